@@ -1,0 +1,66 @@
+"""Reward terms of DESIGN.md section 4 (paper Eq. 6), each returned on its own.
+
+    R_i = r_goal + r_time + r_comfort + r_proximity (+ the collision and off-road penalties)
+
+- r_goal = w_goal on the step the agent reaches its goal.
+- r_time = -w_time on every active step.
+- r_comfort = -w_comfort * sum_c ((a_t,c - a_{t-1},c) / 2)^2 in normalised action units
+  (a jerk penalty: the change of the command over one step, scaled so that a full swing is 1).
+- r_proximity = -w_prox * sum_j w_type(i, j) * relu(1 - d_ij / d_safe,type)^2 with d_ij the
+  signed distance between footprints; vehicle-robot pairs weigh most.
+- r_collision = -w_collision and r_offroad = -w_offroad on the step the agent ends so.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from sim.config import RewardConfig
+
+TERMS = ("goal", "time", "comfort", "proximity", "collision", "offroad")
+
+
+def pair_weights(is_vehicle: torch.Tensor, cfg: RewardConfig, dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, N) proximity weights and safe distances by pair type."""
+    vi, vj = is_vehicle[:, None], is_vehicle[None, :]
+    vv, rr = vi & vj, ~vi & ~vj
+    w = torch.where(vv, cfg.proximity_vv, torch.where(rr, cfg.proximity_rr, cfg.proximity_vr))
+    d = torch.where(vv, cfg.safe_distance_vv_m, torch.where(rr, cfg.safe_distance_rr_m, cfg.safe_distance_vr_m))
+    return w.to(dtype), d.to(dtype)
+
+
+def reward_terms(
+    cfg: RewardConfig,
+    active: torch.Tensor,
+    action_norm: torch.Tensor,
+    prev_action_norm: torch.Tensor,
+    pair_sd: torch.Tensor,
+    pair_active: torch.Tensor,
+    weights: torch.Tensor,
+    safe_m: torch.Tensor,
+    finished: torch.Tensor,
+    collided: torch.Tensor,
+    offroad: torch.Tensor,
+) -> dict[str, torch.Tensor]:
+    """Per-agent terms, each (B, N); zero for agents that were not active this step.
+
+    Args:
+        active: (B, N) agents that acted this step.
+        action_norm, prev_action_norm: (B, N, 2) commands in normalised units.
+        pair_sd: (B, N, N) signed distances after the step; pair_active: (B, N, N) both active.
+        weights, safe_m: (N, N) from ``pair_weights``.
+        finished, collided, offroad: (B, N) events of this step.
+    """
+    dtype = pair_sd.dtype
+    act = active.to(dtype)
+    jerk = (0.5 * (action_norm - prev_action_norm)).square().sum(-1)
+    closeness = torch.relu(1.0 - pair_sd / safe_m).square() * weights
+    closeness = torch.where(pair_active, closeness, 0.0).sum(-1)
+    return {
+        "goal": cfg.goal * finished.to(dtype),
+        "time": -cfg.time_per_step * act,
+        "comfort": -cfg.comfort * jerk * act,
+        "proximity": -cfg.proximity * closeness * act,
+        "collision": -cfg.collision * collided.to(dtype),
+        "offroad": -cfg.offroad * offroad.to(dtype),
+    }

@@ -1,0 +1,155 @@
+"""Sensing: a 360-degree 2D LiDAR, proprioception and a k-nearest object list.
+
+Everything is batched over (B, N) and computed for every slot; inactive observers get zeros.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from sim.config import SimConfig
+from sim.geometry import ray_box_distance, signed_distance, wrap_angle
+from sim.map import LANE_WIDTH_M, ROAD_EDGE_Y_M, ROAD_HALF_LENGTH_M
+from sim.spaces import normalize_action
+
+
+def beam_offsets(n_beams: int, dtype=torch.float32) -> torch.Tensor:
+    """(R,) beam angles in the ego frame, evenly over 360 degrees starting straight ahead."""
+    return torch.arange(n_beams, dtype=dtype) * (2.0 * math.pi / max(n_beams, 1))
+
+
+def lidar_scan(
+    pos_m: torch.Tensor,
+    heading_rad: torch.Tensor,
+    half_extent_m: torch.Tensor,
+    active: torch.Tensor,
+    n_beams: int,
+    range_m: float,
+    road_edge_y_m: float = ROAD_EDGE_Y_M,
+    road_half_length_m: float = ROAD_HALF_LENGTH_M,
+) -> torch.Tensor:
+    """Ranges of each agent's beams to other active footprints and to the road edges.
+
+    Args:
+        pos_m: (B, N, 2) centres; heading_rad: (B, N); half_extent_m: (N, 2); active: (B, N).
+
+    Returns:
+        (B, N, R) range in m, ``range_m`` where nothing is hit.
+    """
+    b, n = heading_rad.shape
+    ang = heading_rad[..., None] + beam_offsets(n_beams, pos_m.dtype)  # (B, N, R)
+    rc, rs = torch.cos(ang), torch.sin(ang)
+    hits = ray_box_distance(
+        pos_m[:, :, None, :],
+        rc[:, :, None, :],
+        rs[:, :, None, :],
+        pos_m[:, None, :, :],
+        heading_rad[:, None, :],
+        half_extent_m[None, None, :, :],
+    )  # (B, N, N, R)
+    blind = ~active[:, None, :] | torch.eye(n, dtype=torch.bool, device=pos_m.device)
+    hits = hits.masked_fill(blind[..., None], math.inf).amin(dim=2)  # (B, N, R)
+    # Road edges: the lines y = +-edge for |x| <= half length.
+    oy, ox = pos_m[..., 1:2], pos_m[..., 0:1]
+    safe_rs = torch.where(rs == 0.0, torch.finfo(rs.dtype).tiny, rs)
+    for edge in (road_edge_y_m, -road_edge_y_m):
+        t = (edge - oy) / safe_rs
+        x_hit = ox + t * rc
+        ok = (t > 0.0) & (x_hit.abs() <= road_half_length_m)
+        hits = torch.minimum(hits, torch.where(ok, t, math.inf))
+    return hits.clamp_max(range_m)
+
+
+def proprioception(state, batch, cfg: SimConfig, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """(B, N, 14) features in the order of ``sim.spaces.PROPRIO_FEATURES``."""
+    iv = batch.is_vehicle.expand_as(state.speed_mps)
+    vmax = torch.where(iv, cfg.vehicle.speed_max_mps, cfg.robot.speed_max_mps)
+    amax = torch.where(iv, -cfg.vehicle.accel_min_mps2, -cfg.robot.accel_min_mps2)
+    unit = batch.route_unit
+    rel = state.pos_m - batch.entry_xy_m
+    # Lateral offset from the entry lane, positive to the left of travel (vehicles only).
+    lateral = unit[..., 0] * rel[..., 1] - unit[..., 1] * rel[..., 0]
+    lane_offset = torch.where(iv, lateral / LANE_WIDTH_M, 0.0)
+    heading_err = torch.where(iv, wrap_angle(state.heading_rad - batch.route_heading_rad), 0.0)
+    prev = normalize_action(state.prev_action, low, high)
+    feats = torch.stack(
+        (
+            state.active.to(state.speed_mps.dtype),
+            iv.to(state.speed_mps.dtype),
+            (~iv).to(state.speed_mps.dtype),
+            state.speed_mps / vmax,
+            state.accel_mps2 / amax,
+            state.s_m / batch.route_length_m,
+            lane_offset,
+            heading_err,
+            prev[..., 0],
+            prev[..., 1],
+            state.pos_m[..., 0] / ROAD_HALF_LENGTH_M,
+            state.pos_m[..., 1] / 11.0,
+            torch.cos(state.heading_rad),
+            torch.sin(state.heading_rad),
+        ),
+        dim=-1,
+    )
+    return feats
+
+
+def object_list(state, batch, cfg: SimConfig) -> torch.Tensor:
+    """(B, N, k, 9) the k nearest active agents within range, in the ego frame.
+
+    Features as in ``sim.spaces.OBJECT_FEATURES``: valid flag, relative position / range,
+    relative velocity / 14 m/s, relative heading (cos, sin), class, signed gap / range.
+    """
+    b, n = state.speed_mps.shape
+    k = min(cfg.k_nearest, n - 1)
+    dtype = state.pos_m.dtype
+    if k <= 0:
+        return torch.zeros(b, n, cfg.k_nearest, 9, dtype=dtype)
+    active = state.active
+    d = state.pos_m[:, None, :, :] - state.pos_m[:, :, None, :]  # (B, N, N, 2), j relative to i
+    dist = d.norm(dim=-1)
+    eligible = active[:, None, :] & active[:, :, None] & (dist <= cfg.object_range_m)
+    eligible &= ~torch.eye(n, dtype=torch.bool, device=dist.device)
+    key = torch.where(eligible, dist, math.inf)
+    near_d, idx = torch.topk(key, k, dim=-1, largest=False)  # (B, N, k)
+    valid = torch.isfinite(near_d)
+
+    def gather(x):  # (B, N, ...) values of the partners -> (B, N, k, ...)
+        flat = x[:, None].expand(b, n, *x.shape[1:])
+        ix = idx.reshape(b, n, k, *([1] * (x.dim() - 2))).expand(b, n, k, *x.shape[2:])
+        return torch.gather(flat, 2, ix)
+
+    c, s = torch.cos(state.heading_rad)[..., None], torch.sin(state.heading_rad)[..., None]
+    rel = torch.gather(d, 2, idx[..., None].expand(b, n, k, 2))
+    vel = state.speed_mps[..., None] * torch.stack((torch.cos(state.heading_rad), torch.sin(state.heading_rad)), -1)
+    dv = gather(vel) - vel[:, :, None, :]
+    other_heading = gather(state.heading_rad)
+    other_vehicle = batch.is_vehicle[idx]
+    gap = signed_distance(
+        state.pos_m[:, :, None, :],
+        state.heading_rad[..., None],
+        batch.half_extent_m[None, :, None, :],
+        gather(state.pos_m),
+        other_heading,
+        batch.half_extent_m[idx],
+    )
+    feats = torch.stack(
+        (
+            valid.to(dtype),
+            (c * rel[..., 0] + s * rel[..., 1]) / cfg.object_range_m,
+            (-s * rel[..., 0] + c * rel[..., 1]) / cfg.object_range_m,
+            (c * dv[..., 0] + s * dv[..., 1]) / 14.0,
+            (-s * dv[..., 0] + c * dv[..., 1]) / 14.0,
+            torch.cos(other_heading - state.heading_rad[..., None]),
+            torch.sin(other_heading - state.heading_rad[..., None]),
+            other_vehicle.to(dtype),
+            gap / cfg.object_range_m,
+        ),
+        dim=-1,
+    )
+    feats = torch.where(valid[..., None], feats, 0.0)
+    if k < cfg.k_nearest:
+        feats = torch.cat((feats, torch.zeros(b, n, cfg.k_nearest - k, 9, dtype=dtype)), dim=2)
+    return feats
