@@ -7,8 +7,9 @@ Order within one step of dt:
    and end; vehicles with a corner beyond a road edge end off-road; agents that reach the end of
    their route finish.
 4. The reward terms are computed (``sim.reward``).
-5. Time advances, and agents due to spawn enter if their entry is clear (otherwise they wait,
-   and the wait counts as delay).
+5. Time advances, and agents due to spawn enter if their entry is clear: no active footprint
+   within the newcomer's full-braking stopping distance (plus 0.5 m) ahead of its entry box.
+   Otherwise they wait, and the wait counts as delay.
 A scenario whose episode is over (time limit, or nobody left) no longer changes.
 """
 
@@ -29,6 +30,7 @@ from sim.spaces import normalize_action, slot_action_bounds
 from sim.state import ACTIVE, COLLIDED, FINISHED, OFFROAD, WAITING, ScenarioBatch, SimState
 
 SPAWN_EPS_S = 1e-6
+SPAWN_MARGIN_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -85,9 +87,15 @@ class Stepper:
             return state
         half = batch.half_extent_m
         entry, ehd = batch.entry_xy_m, batch.route_heading_rad
-        # (B, N, N): entry box of i against the current box of j, and against the entry box of j.
+        # The entry must be clear of active agents over the newcomer's stopping distance at
+        # full braking from its initial speed, plus a margin: its box stretched forward.
+        brake = torch.where(self.is_vehicle, -self.cfg.vehicle.accel_min_mps2, -self.cfg.robot.accel_min_mps2)
+        reach = batch.init_speed_mps.square() / (2.0 * brake) + SPAWN_MARGIN_M  # (B, N)
+        zone_c = entry + 0.5 * reach[..., None] * batch.route_unit
+        zone_h = torch.stack((half[:, 0].expand_as(reach) + 0.5 * reach, half[:, 1].expand_as(reach)), -1)
+        # (B, N, N): entry zone of i against the current box of j; entry box of i against that of j.
         vs_now = boxes_overlap(
-            entry[:, :, None], ehd[:, :, None], half[None, :, None], state.pos_m[:, None], state.heading_rad[:, None], half[None, None]
+            zone_c[:, :, None], ehd[:, :, None], zone_h[:, :, None], state.pos_m[:, None], state.heading_rad[:, None], half[None, None]
         )
         vs_entry = boxes_overlap(entry[:, :, None], ehd[:, :, None], half[None, :, None], entry[:, None], ehd[:, None], half[None, None])
         n = due.shape[1]

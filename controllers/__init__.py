@@ -1,0 +1,1 @@
+"""Controllers: the scripted baseline, and (later) MAPPO policies and the safety layers."""

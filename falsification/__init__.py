@@ -1,0 +1,1 @@
+"""Falsification: adversarial search over scenario parameters (DESIGN.md section 9)."""
