@@ -1,0 +1,174 @@
+"""The ``dmps-verify`` command line: a thin shell over library functions.
+
+Exit codes: 0 success, 2 invalid input (a malformed scenario or argument; nothing is written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from sim.scenario import DENSITIES, ScenarioError
+
+console = Console()
+err_console = Console(stderr=True)
+
+
+def _rate_cell(m: dict) -> str:
+    if "ci95" in m:
+        lo, hi = m["ci95"]
+        return f"{m['value']:.1f}%  ({m['count']}/{m['of']}, 95% CI {lo:.1f}-{hi:.1f})"
+    return f"{m['value']:.3f}  (n = {m['of']})"
+
+
+def metrics_table(metrics: dict, title: str) -> Table:
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("value")
+    for key, m in metrics.items():
+        if isinstance(m, dict):
+            table.add_row(key, _rate_cell(m))
+    return table
+
+
+def cmd_simulate(args) -> int:
+    from rich.progress import Progress
+
+    from dmps_verify.simulate import make_controller, run_episodes, scenarios_for, write_metrics
+    from sim.config import SimConfig
+    from sim.map import arterial_map
+    from sim.render import render_episode
+
+    cfg = SimConfig(lidar_beams=args.lidar_beams)
+    scenarios = scenarios_for(args.scenario, args.episodes, args.seed)
+    controller = make_controller(args.controller, cfg)
+    record = [0] if args.render else []
+    with Progress(console=err_console, transient=True) as bar:
+        task = bar.add_task("episodes", total=len(scenarios))
+        result = run_episodes(
+            scenarios, controller, cfg, batch_size=args.batch_size, record=record,
+            progress=lambda done: bar.update(task, completed=done),
+        )
+    out = Path(args.out)
+    path = write_metrics(result.metrics, out)
+    console.print(metrics_table(result.metrics, f"{args.controller} on {args.scenario}, {args.episodes} episodes"))
+    console.print(f"wrote {path}")
+    if args.render:
+        tr = result.traces[0]
+        target = out / f"episode0.{args.render}"
+        render_episode(arterial_map(), tr.poses, tr.status, tr.is_vehicle, tr.half, target, cfg.dt_s)
+        console.print(f"wrote {target}")
+    return 0
+
+
+def cmd_scenario(args) -> int:
+    from sim.scenario import generate
+
+    scen = generate(args.density, args.seed)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    scen.save(args.out)
+    console.print(f"wrote {args.out}: {len(scen.vehicles)} vehicles, {len(scen.robots)} robots (seed {args.seed})")
+    return 0
+
+
+def cmd_layout(args) -> int:
+    from sim.map import arterial_map
+    from sim.render import plot_layout
+
+    world = arterial_map()
+    path = plot_layout(world, args.out)
+    pts = world.conflict_points()
+    n_vr = sum(p.kind == "vehicle-robot" for p in pts)
+    console.print(f"wrote {path}: {n_vr} vehicle-robot and {len(pts) - n_vr} robot-robot conflict points")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    if args.target != "sim":
+        raise SystemExit(f"unknown bench target {args.target!r}")
+    from dmps_verify.bench import bench_sim
+
+    sizes = tuple(int(x) for x in args.batch_sizes.split(","))
+    say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
+    res = bench_sim(sizes, steps=args.steps, repeats=args.repeats, compile=not args.no_compile, peer=not args.no_peer, progress=say)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    table = Table(title="bench sim: agent-steps/s (median of repeats), dense traffic")
+    for col in ("B", "LiDAR", "ours", "VMAS", "ours / VMAS", "active share"):
+        table.add_column(col)
+    for key, ours in res["agent_steps_per_s"].items():
+        b, lid = key.split("_")
+        peer = res["vmas_agent_steps_per_s"].get(key)
+        table.add_row(
+            b[1:], "32 beams" if lid == "lidar" else "off", f"{ours:,.0f}",
+            "-" if peer is None else f"{peer:,.0f}", "-" if not peer else f"{ours / peer:.2f}",
+            f"{res['active_slot_share'][key]:.2f}",
+        )
+    console.print(table)
+    if res["ratio_b256_lidar"] is not None:
+        console.print(f"ratio at B = 256 with LiDAR: {res['ratio_b256_lidar']:.2f}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dmps-verify", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="run episodes and write metrics.json")
+    s.add_argument("--scenario", default="dense", help=f"a density ({', '.join(DENSITIES)}) or a scenario JSON file")
+    s.add_argument("--episodes", type=int, default=20)
+    s.add_argument("--controller", default="scripted", help="scripted or zero")
+    s.add_argument("--seed", type=int, default=0, help="seed of the first generated scenario")
+    s.add_argument("--out", default="runs/simulate")
+    s.add_argument("--batch-size", type=int, default=64, help="episodes simulated at once")
+    s.add_argument("--lidar-beams", type=int, default=32)
+    s.add_argument("--render", choices=("gif", "png"), help="render episode 0")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("scenario", help="write a generated scenario file to start from")
+    s.add_argument("--density", default="dense", choices=tuple(DENSITIES))
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=cmd_scenario)
+
+    s = sub.add_parser("layout", help="plot the map with its conflict points")
+    s.add_argument("--out", default="docs/layout.png")
+    s.set_defaults(func=cmd_layout)
+
+    s = sub.add_parser("bench", help="benchmarks (sim)")
+    s.add_argument("target", choices=("sim",))
+    s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.add_argument("--batch-sizes", default="1,64,256")
+    s.add_argument("--steps", type=int, default=20)
+    s.add_argument("--repeats", type=int, default=3)
+    s.add_argument("--no-compile", action="store_true", help="eager PyTorch only")
+    s.add_argument("--no-peer", action="store_true", help="skip VMAS")
+    s.set_defaults(func=cmd_bench)
+    return p
+
+
+def _check_args(args) -> None:
+    for name in ("episodes", "batch_size", "steps", "repeats"):
+        v = getattr(args, name, None)
+        if v is not None and v < 1:
+            raise ScenarioError(f"--{name.replace('_', '-')}", f"must be >= 1, got {v}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        _check_args(args)
+        return args.func(args)
+    except ScenarioError as exc:
+        err_console.print(f"error: {exc}", highlight=False, soft_wrap=True)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""Plots of the map (the counterpart of the paper's Fig. 2) and of recorded episodes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.patches import Polygon  # noqa: E402
+
+from sim.map import IntersectionMap  # noqa: E402
+
+STATUS_COLOURS = {0: "none", 1: None, 2: "none", 3: "black", 4: "grey", 5: "none"}
+
+
+def draw_map(ax, world: IntersectionMap, conflicts: bool = True, xlim=(-30, 30)) -> None:
+    """Road, lane centre lines, corridors and (optionally) conflict points."""
+    e, hl = world.road_edge_y_m, world.road_half_length_m
+    ax.add_patch(Polygon([(-hl, -e), (hl, -e), (hl, e), (-hl, e)], closed=True, color="0.85", zorder=0))
+    ax.axhline(e, color="0.3", lw=1.5)
+    ax.axhline(-e, color="0.3", lw=1.5)
+    ax.axhline(0.0, color="gold", lw=1.2)
+    for lane in world.lanes:
+        (x0, y0), (x1, y1) = lane.start_xy_m, lane.end_xy_m
+        ax.plot([x0, x1], [y0, y1], ls="--", color="white", lw=0.8)
+        ax.annotate("", xy=(x0 + 0.06 * (x1 - x0), y0), xytext=(x0 + 0.02 * (x1 - x0), y0),
+                    arrowprops={"arrowstyle": "->", "color": "0.4"})
+    for cor in world.corridors:
+        (x0, y0), (x1, y1) = cor.start_xy_m, cor.end_xy_m
+        ax.plot([x0, x1], [y0, y1], color="tab:green", lw=2.0, alpha=0.7)
+        lx, ly = (x0, y0 - 1.2) if cor.diagonal else (x1, y1 + 0.4)
+        ax.text(lx, ly, cor.name, fontsize=7, ha="center", color="tab:green")
+    if conflicts:
+        pts = world.conflict_points()
+        vr = np.array([p.xy_m for p in pts if p.kind == "vehicle-robot"])
+        rr = np.array([p.xy_m for p in pts if p.kind == "robot-robot"])
+        if len(vr):
+            ax.scatter(vr[:, 0], vr[:, 1], s=28, marker="o", color="tab:red", zorder=5,
+                       label=f"vehicle-robot conflict ({len(vr)})")
+        if len(rr):
+            ax.scatter(rr[:, 0], rr[:, 1], s=36, marker="D", color="tab:blue", zorder=5,
+                       label=f"robot-robot conflict ({len(rr)})")
+    ax.set_xlim(*xlim)
+    ax.set_ylim(-13, 13)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+
+
+def plot_layout(world: IntersectionMap, path: str | Path) -> Path:
+    """Writes the layout with its conflict points (cf. the paper's Fig. 2)."""
+    fig, ax = plt.subplots(figsize=(10, 5))
+    draw_map(ax, world)
+    ax.set_title("Arterial intersection: lanes, robot corridors and conflict points")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _box(x, y, h, hx, hy):
+    c, s = np.cos(h), np.sin(h)
+    local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+    return local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
+
+
+def render_episode(
+    world: IntersectionMap,
+    poses: np.ndarray,
+    status: np.ndarray,
+    is_vehicle: np.ndarray,
+    half: np.ndarray,
+    path: str | Path,
+    dt_s: float,
+    every: int = 2,
+) -> Path:
+    """Animates a recorded episode to a GIF (or a PNG of the last frame for ``.png`` paths).
+
+    Args:
+        poses: (T, N, 3) x, y, heading; status: (T, N) status codes; half: (N, 2).
+    """
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(10, 5))
+    draw_map(ax, world, conflicts=False, xlim=(-60, 60))
+    patches = []
+    for k in range(poses.shape[1]):
+        colour = "tab:blue" if is_vehicle[k] else "tab:orange"
+        p = Polygon(np.zeros((4, 2)), closed=True, fc=colour, ec="k", lw=0.5, visible=False)
+        ax.add_patch(p)
+        patches.append(p)
+    title = ax.set_title("")
+
+    def draw(t):
+        for k, p in enumerate(patches):
+            st = int(status[t, k])
+            p.set_visible(st in (1, 3, 4))
+            if st in (1, 3, 4):
+                p.set_xy(_box(*poses[t, k], *half[k]))
+                p.set_facecolor({3: "red", 4: "grey"}.get(st, "tab:blue" if is_vehicle[k] else "tab:orange"))
+        title.set_text(f"t = {t * dt_s:5.1f} s   (red: collided)")
+        return patches
+
+    frames = list(range(0, poses.shape[0], every))
+    if path.suffix == ".png":
+        draw(frames[-1] if frames else 0)
+        fig.savefig(path, dpi=110)
+    else:
+        anim = FuncAnimation(fig, draw, frames=frames, blit=False)
+        anim.save(path, writer=PillowWriter(fps=int(round(1.0 / (dt_s * every)))))
+    plt.close(fig)
+    return path
