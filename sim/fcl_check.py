@@ -1,7 +1,14 @@
 """Exact collision checks with python-fcl on the same boxes as the vectorised simulator.
 
-Footprints are FCL boxes of height 1 m in the plane z = 0, so 3D contact equals 2D overlap.
-FCL result objects are created fresh for every query (fcl #117, python-fcl #25).
+Footprints are FCL objects centred on the plane z = 0, so 3D contact and distance equal 2D
+overlap and distance. Two FCL pitfalls shape this module (both found by tests/test_geometry.py):
+- Distance uses triangle meshes of the boxes (``BVHModel``, exact triangle tests): with the
+  ``Box`` primitive, FCL's GJK distance is wrong for parallel faces (two 1 x 2 m boxes 2 m apart
+  came back as 2.56 m).
+- Overlap and continuous collision use the ``Box`` primitive: a mesh test only intersects
+  triangles, so a box wholly inside another would be missed.
+The two objects of a query get different heights (1.0 m and 1.5 m) so that no faces are
+coplanar. FCL result objects are created fresh for every query (fcl #117, python-fcl #25).
 
 - Discrete: ``fcl.collide`` and ``fcl.distance`` at one instant.
 - Continuous (swept) between two poses of each box, over one step. The motion within the step is
@@ -21,7 +28,7 @@ from dataclasses import dataclass
 import fcl
 import numpy as np
 
-BOX_HEIGHT_M = 1.0
+HEIGHT_A_M, HEIGHT_B_M = 1.0, 1.5
 
 
 def fcl_version() -> str:
@@ -40,21 +47,44 @@ def _transform(x: float, y: float, heading: float) -> fcl.Transform:
     return fcl.Transform(quat, np.array([x, y, 0.0]))
 
 
-def _object(pose, half) -> fcl.CollisionObject:
-    box = fcl.Box(2.0 * float(half[0]), 2.0 * float(half[1]), BOX_HEIGHT_M)
-    return fcl.CollisionObject(box, _transform(float(pose[0]), float(pose[1]), float(pose[2])))
+_FACES = np.array(
+    [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]
+)
+
+
+def _box(half, height: float) -> fcl.Box:
+    return fcl.Box(2.0 * float(half[0]), 2.0 * float(half[1]), height)
+
+
+def _mesh(half, height: float) -> fcl.BVHModel:
+    """A box as a triangle mesh: vertex k has signs (x, y, z) from the bits of k."""
+    hx, hy, hz = float(half[0]), float(half[1]), 0.5 * height
+    verts = np.array([[sx * hx, sy * hy, sz * hz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    mesh = fcl.BVHModel()
+    mesh.beginModel(len(verts), len(_FACES))
+    mesh.addSubModel(verts, _FACES)
+    mesh.endModel()
+    return mesh
+
+
+def _object(pose, half, height: float, mesh: bool = False) -> fcl.CollisionObject:
+    shape = _mesh(half, height) if mesh else _box(half, height)
+    return fcl.CollisionObject(shape, _transform(float(pose[0]), float(pose[1]), float(pose[2])))
 
 
 def overlap(pose_a, half_a, pose_b, half_b) -> bool:
     """Discrete FCL overlap of two boxes; poses are (x, y, heading)."""
     req, res = fcl.CollisionRequest(), fcl.CollisionResult()
-    return fcl.collide(_object(pose_a, half_a), _object(pose_b, half_b), req, res) > 0
+    return fcl.collide(_object(pose_a, half_a, HEIGHT_A_M), _object(pose_b, half_b, HEIGHT_B_M), req, res) > 0
 
 
 def distance(pose_a, half_a, pose_b, half_b) -> float:
     """FCL distance between two boxes (meaningful when they are disjoint)."""
     req, res = fcl.DistanceRequest(), fcl.DistanceResult()
-    return float(fcl.distance(_object(pose_a, half_a), _object(pose_b, half_b), req, res))
+    a = _object(pose_a, half_a, HEIGHT_A_M, mesh=True)
+    b = _object(pose_b, half_b, HEIGHT_B_M, mesh=True)
+    return float(fcl.distance(a, b, req, res))
 
 
 def _lerp_pose(p0, p1, f: float) -> tuple[float, float, float]:
@@ -81,8 +111,7 @@ def swept_collision(
 ) -> SweptResult:
     """Continuous check between poses a0 -> a1 and b0 -> b1 (each (x, y, heading))."""
     toc_ccd = math.inf
-    box_a = fcl.Box(2.0 * float(half_a[0]), 2.0 * float(half_a[1]), BOX_HEIGHT_M)
-    box_b = fcl.Box(2.0 * float(half_b[0]), 2.0 * float(half_b[1]), BOX_HEIGHT_M)
+    box_a, box_b = _box(half_a, HEIGHT_A_M), _box(half_b, HEIGHT_B_M)
     for k in range(substeps):
         f0, f1 = k / substeps, (k + 1) / substeps
         pa0, pa1 = _lerp_pose(a0, a1, f0), _lerp_pose(a0, a1, f1)
