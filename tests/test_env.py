@@ -1,0 +1,122 @@
+"""Batched stepping equals a per-scenario loop; determinism; reset of one index; sensors."""
+
+import math
+
+import pytest
+import torch
+
+from controllers.scripted import scripted_action
+from sim.config import SimConfig
+from sim.env import IntersectionEnv
+from sim.scenario import AgentSpec, Scenario, generate
+from sim.sensors import lidar_scan
+from sim.state import ACTIVE, WAITING
+
+D = torch.float64
+
+
+def _rollout(scenarios, steps, chunk=64, lidar=8):
+    env = IntersectionEnv(SimConfig(lidar_beams=lidar, chunk_size=chunk), dtype=D)
+    obs = [env.reset(scenarios)]
+    poses = []
+    for _ in range(steps):
+        res = env.step(scripted_action(env.batch, env.state, env.cfg))
+        obs.append(res.obs)
+        poses.append(torch.cat((env.state.pos_m, env.state.heading_rad[..., None]), -1))
+    return env, torch.stack(obs, 1), torch.stack(poses, 1)
+
+
+def test_batched_equals_per_scenario_loop():
+    scenarios = [generate("dense", s) for s in (11, 12, 13, 14, 15)]
+    env_b, obs_b, poses_b = _rollout(scenarios, 120, chunk=2)  # chunks of 2, 2 and 1
+    for k, scen in enumerate(scenarios):
+        env_1, obs_1, poses_1 = _rollout([scen], 120)
+        # Vectorised math kernels may round the tail of a loop differently from its body, so
+        # values may differ in the last bit (seen: 1.1e-16 in one gap feature); events match exactly.
+        assert torch.allclose(poses_b[k], poses_1[0], rtol=0, atol=1e-12)
+        assert torch.allclose(obs_b[k], obs_1[0], rtol=0, atol=1e-12)
+        assert torch.equal(env_b.state.status[k], env_1.state.status[0])
+        assert torch.equal(env_b.state.end_step[k], env_1.state.end_step[0])
+
+
+def test_same_seed_identical_trajectory_and_order_independent():
+    a = [generate("medium", 5), generate("medium", 6)]
+    _, _, p1 = _rollout(a, 80)
+    _, _, p2 = _rollout([generate("medium", 5), generate("medium", 6)], 80)
+    _, _, p3 = _rollout(a[::-1], 80)
+    assert torch.equal(p1, p2)
+    assert torch.equal(p1[0], p3[1]) and torch.equal(p1[1], p3[0])
+
+
+def test_reset_at_resets_one_index_only():
+    env = IntersectionEnv(SimConfig(lidar_beams=0), dtype=D)
+    env.reset([generate("dense", 1), generate("dense", 2)])
+    for _ in range(30):
+        env.step(scripted_action(env.batch, env.state, env.cfg), observe=False)
+    before = env.state.pos_m[1].clone()
+    env.reset_at(0, generate("light", 9))
+    assert int(env.state.step[0]) == 0 and int(env.state.step[1]) == 30
+    assert torch.equal(env.state.pos_m[1], before)
+    # Slot layout stays 10 + 15; the light scenario uses 3 + 4 of them.
+    assert int(env.batch.present[0].sum()) == 7
+    fresh = IntersectionEnv(SimConfig(lidar_beams=0), dtype=D)
+    fresh.reset([generate("light", 9)])
+    assert torch.equal(env.state.pos_m[0], fresh.state.pos_m[0])
+    with pytest.raises(IndexError):
+        env.reset_at(5, generate("light", 9))
+
+
+def test_spawn_waits_for_clear_entry():
+    # Two robots on one corridor, the second due 0.1 s after the first. The first is stopped by
+    # the actions, so the second must wait until the first has moved on.
+    scen = Scenario((
+        AgentSpec("robot", 0.0, 0, 1, 1.0),
+        AgentSpec("robot", 1.5, 0, 1, 1.0),
+    ))
+    env = IntersectionEnv(SimConfig(lidar_beams=0), n_vehicles=0, n_robots=2, dtype=D)
+    env.reset([scen])
+    stop = torch.tensor([[[-1.0, 0.0], [0.0, 0.0]]], dtype=D)
+    for _ in range(20):  # brake from 1 m/s to 0 within 1 s, then stand for another second
+        env.step(stop, observe=False)
+    assert int(env.state.status[0, 1]) == WAITING  # due at 1.5 s, but the entry is blocked
+    go = torch.tensor([[[1.0, 0.0], [0.0, 0.0]]], dtype=D)
+    for _ in range(40):
+        env.step(go, observe=False)
+    assert int(env.state.status[0, 1]) == ACTIVE
+    assert int(env.state.spawn_step[0, 1]) > 20
+
+
+def test_lidar_golden():
+    # Observer at the origin facing +x; a robot box (half 0.35 x 0.3) at (10, 0) and the road edge
+    # at y = 7: beam 0 hits the robot at 10 - 0.35 = 9.65; beam 90 deg hits the edge at 7.
+    pos = torch.tensor([[[0.0, 0.0], [10.0, 0.0]]], dtype=D)
+    hd = torch.zeros(1, 2, dtype=D)
+    half = torch.tensor([[2.35, 0.95], [0.35, 0.3]], dtype=D)
+    active = torch.ones(1, 2, dtype=torch.bool)
+    scan = lidar_scan(pos, hd, half, active, 4, 30.0)
+    assert scan[0, 0].tolist() == pytest.approx([9.65, 7.0, 30.0, 7.0])
+    # From the robot looking back (beam 180 deg = index 2): the car's front at 2.35 -> 10 - 2.35.
+    assert float(scan[0, 1, 2]) == pytest.approx(10.0 - 0.35 - 2.35 + 0.35)
+    # An inactive box is invisible.
+    scan = lidar_scan(pos, hd, half, torch.tensor([[True, False]]), 4, 30.0)
+    assert float(scan[0, 0, 0]) == pytest.approx(30.0)
+
+
+def test_observation_layout_and_inactive_zero():
+    env = IntersectionEnv(SimConfig(lidar_beams=16, k_nearest=4), dtype=D)
+    obs = env.reset([generate("dense", 3)])
+    assert obs.shape == (1, 25, 14 + 4 * 9 + 16)
+    waiting = ~env.state.active[0]
+    assert waiting.any() and (obs[0][waiting] == 0).all()
+    assert torch.isfinite(obs).all()
+    active = env.state.active[0]
+    assert (obs[0, active, 0] == 1).all()
+
+
+def test_episode_ends_and_freezes():
+    env = IntersectionEnv(SimConfig(lidar_beams=0, episode_limit_s=2.0), dtype=D)
+    env.reset([generate("light", 0)])
+    for _ in range(25):
+        res = env.step(scripted_action(env.batch, env.state, env.cfg), observe=False)
+    assert bool(res.done[0]) and int(env.state.step[0]) == 20
+    assert not res.acted.any() and math.isclose(float(res.reward.abs().sum()), 0.0)
