@@ -40,7 +40,7 @@ def ours_agent_steps_per_s(
     rates, active = [], []
     for r in range(repeats + 1):  # the first round warms up (and compiles)
         env.reset(scenarios)
-        for _ in range(30):  # let most agents spawn before timing
+        for _ in range(100):  # t = 10 s: every agent is due, most are on the map
             env.step(action)
         active.append(float(env.state.active.float().mean()))
         dt = _time_steps(lambda: env.step(action), steps)

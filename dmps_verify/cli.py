@@ -31,8 +31,10 @@ def metrics_table(metrics: dict, title: str) -> Table:
     table.add_column("metric")
     table.add_column("value")
     for key, m in metrics.items():
-        if isinstance(m, dict):
+        if isinstance(m, dict) and "value" in m:
             table.add_row(key, _rate_cell(m))
+    for term, v in metrics.get("reward_terms_per_agent", {}).items():
+        table.add_row(f"reward: {term} (per agent)", f"{v:+.3f}")
     return table
 
 
@@ -51,7 +53,11 @@ def cmd_simulate(args) -> int:
     with Progress(console=err_console, transient=True) as bar:
         task = bar.add_task("episodes", total=len(scenarios))
         result = run_episodes(
-            scenarios, controller, cfg, batch_size=args.batch_size, record=record,
+            scenarios,
+            controller,
+            cfg,
+            batch_size=args.batch_size,
+            record=record,
             progress=lambda done: bar.update(task, completed=done),
         )
     out = Path(args.out)
@@ -95,7 +101,9 @@ def cmd_bench(args) -> int:
 
     sizes = tuple(int(x) for x in args.batch_sizes.split(","))
     say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
-    res = bench_sim(sizes, steps=args.steps, repeats=args.repeats, compile=not args.no_compile, peer=not args.no_peer, progress=say)
+    res = bench_sim(
+        sizes, steps=args.steps, repeats=args.repeats, compile=not args.no_compile, peer=not args.no_peer, progress=say
+    )
     if args.json:
         print(json.dumps(res))
         return 0
@@ -106,8 +114,11 @@ def cmd_bench(args) -> int:
         b, lid = key.split("_")
         peer = res["vmas_agent_steps_per_s"].get(key)
         table.add_row(
-            b[1:], "32 beams" if lid == "lidar" else "off", f"{ours:,.0f}",
-            "-" if peer is None else f"{peer:,.0f}", "-" if not peer else f"{ours / peer:.2f}",
+            b[1:],
+            "32 beams" if lid == "lidar" else "off",
+            f"{ours:,.0f}",
+            "-" if peer is None else f"{peer:,.0f}",
+            "-" if not peer else f"{ours / peer:.2f}",
             f"{res['active_slot_share'][key]:.2f}",
         )
     console.print(table)

@@ -75,24 +75,20 @@ def run_episodes(
     n_r = max(len(s.robots) for s in scenarios)
     record = set(record)
     parts, traces = [], {}
+    term_sums: dict[str, float] = {}
     for start in range(0, len(scenarios), batch_size):
         chunk = scenarios[start : start + batch_size]
         env = IntersectionEnv(cfg, n_v, n_r)
         obs = env.reset(chunk)
         keep = [k for k in range(len(chunk)) if start + k in record]
-        frames = {k: [] for k in keep}
-
-        def snap():
-            st = env.state
-            pose = torch.cat((st.pos_m, st.heading_rad[..., None]), -1)
-            for k in keep:
-                frames[k].append((pose[k].numpy().copy(), st.status[k].numpy().copy()))
-
-        snap()
+        frames: dict[int, list] = {k: [] for k in keep}
+        _snapshot(env, keep, frames)
         while not bool(env.done().all()):
             res = env.step(controller(env.batch, env.state, obs))
             obs = res.obs
-            snap()
+            for name, value in res.terms.items():
+                term_sums[name] = term_sums.get(name, 0.0) + float(value.sum())
+            _snapshot(env, keep, frames)
         parts.append(outcomes(env.batch, env.state, cfg.dt_s, episode_offset=start))
         for k in keep:
             traces[start + k] = Trace(
@@ -104,7 +100,18 @@ def run_episodes(
         if progress:
             progress(min(start + batch_size, len(scenarios)))
     out = merge(parts)
-    return RunResult(metrics=summarize(out, len(scenarios)), outcomes=out, traces=traces)
+    metrics = summarize(out, len(scenarios))
+    n_agents = max(int(out.spawned.sum()), 1)
+    # Each reward term on its own: the mean return of that term per spawned agent.
+    metrics["reward_terms_per_agent"] = {k: v / n_agents for k, v in term_sums.items()}
+    return RunResult(metrics=metrics, outcomes=out, traces=traces)
+
+
+def _snapshot(env: IntersectionEnv, keep: list[int], frames: dict[int, list]) -> None:
+    st = env.state
+    pose = torch.cat((st.pos_m, st.heading_rad[..., None]), -1)
+    for k in keep:
+        frames[k].append((pose[k].numpy().copy(), st.status[k].numpy().copy()))
 
 
 def write_metrics(metrics: dict, out_dir: str | Path) -> Path:

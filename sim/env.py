@@ -21,7 +21,7 @@ from sim.scenario import DENSITIES, Scenario
 from sim.sensors import lidar_scan, object_list, proprioception
 from sim.spaces import obs_dim
 from sim.state import ScenarioBatch, SimState, build_batch, initial_state
-from sim.step import Stepper, StepInfo
+from sim.step import StepInfo, Stepper
 
 
 def _cat(items: list, dim: int = 0):

@@ -48,8 +48,20 @@ def _transform(x: float, y: float, heading: float) -> fcl.Transform:
 
 
 _FACES = np.array(
-    [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
-     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]]
+    [
+        [0, 1, 3],
+        [0, 3, 2],
+        [4, 6, 7],
+        [4, 7, 5],
+        [0, 4, 5],
+        [0, 5, 1],
+        [2, 3, 7],
+        [2, 7, 6],
+        [0, 2, 6],
+        [0, 6, 4],
+        [1, 5, 7],
+        [1, 7, 3],
+    ]
 )
 
 
@@ -106,9 +118,7 @@ class SweptResult:
     """Earliest contact as a fraction of the step (1.0 when none)."""
 
 
-def swept_collision(
-    a0, a1, half_a, b0, b1, half_b, substeps: int = 8, samples: int = 64
-) -> SweptResult:
+def swept_collision(a0, a1, half_a, b0, b1, half_b, substeps: int = 8, samples: int = 64) -> SweptResult:
     """Continuous check between poses a0 -> a1 and b0 -> b1 (each (x, y, heading))."""
     toc_ccd = math.inf
     box_a, box_b = _box(half_a, HEIGHT_A_M), _box(half_b, HEIGHT_B_M)
@@ -197,7 +207,9 @@ def check_trajectory(
             # Cheap rejection: the swept discs cannot meet.
             reach = np.hypot(*half[i]) + np.hypot(*half[j])
             gap0 = np.hypot(*(poses[t, i, :2] - poses[t, j, :2]))
-            move = np.hypot(*(poses[t + 1, i, :2] - poses[t, i, :2])) + np.hypot(*(poses[t + 1, j, :2] - poses[t, j, :2]))
+            move = np.hypot(*(poses[t + 1, i, :2] - poses[t, i, :2])) + np.hypot(
+                *(poses[t + 1, j, :2] - poses[t, j, :2])
+            )
             if gap0 > reach + move:
                 continue
             r = swept_collision(poses[t, i], poses[t + 1, i], half[i], poses[t, j], poses[t + 1, j], half[j])

@@ -113,9 +113,7 @@ def signed_distance(centre_a, heading_a, half_a, centre_b, heading_b, half_b) ->
     Positive: the Euclidean distance between the footprints. Negative: minus the penetration
     depth. See the module docstring for the derivation.
     """
-    shape = torch.broadcast_shapes(
-        centre_a.shape[:-1], heading_a.shape, centre_b.shape[:-1], heading_b.shape
-    )
+    shape = torch.broadcast_shapes(centre_a.shape[:-1], heading_a.shape, centre_b.shape[:-1], heading_b.shape)
     ca, ha, ea = centre_a.expand(*shape, 2), heading_a.expand(shape), half_a.expand(*shape, 2)
     cb, hb, eb = centre_b.expand(*shape, 2), heading_b.expand(shape), half_b.expand(*shape, 2)
     gaps = sat_gaps(ca, ha, ea, cb, hb, eb)
@@ -128,9 +126,7 @@ def signed_distance(centre_a, heading_a, half_a, centre_b, heading_b, half_b) ->
     return torch.where(depth < 0.0, depth, separated)
 
 
-def pairwise_signed_distance(
-    centre: torch.Tensor, heading: torch.Tensor, half: torch.Tensor
-) -> torch.Tensor:
+def pairwise_signed_distance(centre: torch.Tensor, heading: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
     """Signed distance between every pair of N boxes: (..., N, 2) -> (..., N, N).
 
     The diagonal holds +inf, so that minima over partners ignore self-pairs.

@@ -111,9 +111,7 @@ class IntersectionMap:
         for lane, cor in itertools.product(self.lanes, self.corridors):
             hit = _intersect(lane, cor)
             if hit is not None:
-                points.append(
-                    ConflictPoint("vehicle-robot", lane.point(hit[0]), lane.name, cor.name, *hit)
-                )
+                points.append(ConflictPoint("vehicle-robot", lane.point(hit[0]), lane.name, cor.name, *hit))
         for ca, cb in itertools.combinations(self.corridors, 2):
             hit = _intersect(ca, cb)
             if hit is not None:
@@ -150,9 +148,7 @@ def arterial_map() -> IntersectionMap:
         Lane("W-inner", (x1, 1.75), (x0, 1.75), direction=-1),
         Lane("W-outer", (x1, 5.25), (x0, 5.25), direction=-1),
     )
-    corridors = tuple(
-        Corridor(f"P{x:+d}", (float(x), -11.0), (float(x), 11.0)) for x in (-12, -4, 4, 12)
-    ) + (
+    corridors = tuple(Corridor(f"P{x:+d}", (float(x), -11.0), (float(x), 11.0)) for x in (-12, -4, 4, 12)) + (
         Corridor("D-up", (-11.0, -11.0), (11.0, 11.0), diagonal=True),
         Corridor("D-down", (-11.0, 11.0), (11.0, -11.0), diagonal=True),
     )

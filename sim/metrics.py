@@ -107,7 +107,9 @@ def outcomes(batch: ScenarioBatch, state: SimState, dt_s: float, episode_offset:
 
 
 def merge(parts: list[AgentOutcomes]) -> AgentOutcomes:
-    return AgentOutcomes(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in AgentOutcomes.__dataclass_fields__})
+    return AgentOutcomes(
+        **{k: np.concatenate([getattr(p, k) for p in parts]) for k in AgentOutcomes.__dataclass_fields__}
+    )
 
 
 def summarize(o: AgentOutcomes, n_episodes: int) -> dict:

@@ -8,8 +8,6 @@ truncated at the episode limit.
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import torch
 from pettingzoo import ParallelEnv
@@ -42,17 +40,20 @@ class IntersectionParallelEnv(ParallelEnv):
             f"robot_{k}" for k in range(self.n_robots)
         ]
         self._slot = {name: k for k, name in enumerate(self.possible_agents)}
+        obs_space = observation_space(self.cfg)
+        self._obs_spaces = {a: obs_space for a in self.possible_agents}
+        self._act_spaces = {
+            a: action_space(self.cfg, "vehicle" if a.startswith("vehicle") else "robot") for a in self.possible_agents
+        }
         self.sim = IntersectionEnv(self.cfg, self.n_vehicles, self.n_robots, dtype=torch.float32)
         self.agents: list[str] = []
         self._seed = 0
 
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent):
-        return observation_space(self.cfg)
+        return self._obs_spaces[agent]
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent):
-        return action_space(self.cfg, "vehicle" if agent.startswith("vehicle") else "robot")
+        return self._act_spaces[agent]
 
     def reset(self, seed=None, options=None):
         if seed is not None:

@@ -26,8 +26,12 @@ def draw_map(ax, world: IntersectionMap, conflicts: bool = True, xlim=(-30, 30))
     for lane in world.lanes:
         (x0, y0), (x1, y1) = lane.start_xy_m, lane.end_xy_m
         ax.plot([x0, x1], [y0, y1], ls="--", color="white", lw=0.8)
-        ax.annotate("", xy=(x0 + 0.06 * (x1 - x0), y0), xytext=(x0 + 0.02 * (x1 - x0), y0),
-                    arrowprops={"arrowstyle": "->", "color": "0.4"})
+        ax.annotate(
+            "",
+            xy=(x0 + 0.06 * (x1 - x0), y0),
+            xytext=(x0 + 0.02 * (x1 - x0), y0),
+            arrowprops={"arrowstyle": "->", "color": "0.4"},
+        )
     for cor in world.corridors:
         (x0, y0), (x1, y1) = cor.start_xy_m, cor.end_xy_m
         ax.plot([x0, x1], [y0, y1], color="tab:green", lw=2.0, alpha=0.7)
@@ -38,11 +42,25 @@ def draw_map(ax, world: IntersectionMap, conflicts: bool = True, xlim=(-30, 30))
         vr = np.array([p.xy_m for p in pts if p.kind == "vehicle-robot"])
         rr = np.array([p.xy_m for p in pts if p.kind == "robot-robot"])
         if len(vr):
-            ax.scatter(vr[:, 0], vr[:, 1], s=28, marker="o", color="tab:red", zorder=5,
-                       label=f"vehicle-robot conflict ({len(vr)})")
+            ax.scatter(
+                vr[:, 0],
+                vr[:, 1],
+                s=28,
+                marker="o",
+                color="tab:red",
+                zorder=5,
+                label=f"vehicle-robot conflict ({len(vr)})",
+            )
         if len(rr):
-            ax.scatter(rr[:, 0], rr[:, 1], s=36, marker="D", color="tab:blue", zorder=5,
-                       label=f"robot-robot conflict ({len(rr)})")
+            ax.scatter(
+                rr[:, 0],
+                rr[:, 1],
+                s=36,
+                marker="D",
+                color="tab:blue",
+                zorder=5,
+                label=f"robot-robot conflict ({len(rr)})",
+            )
     ax.set_xlim(*xlim)
     ax.set_ylim(-13, 13)
     ax.set_aspect("equal")

@@ -99,7 +99,7 @@ class Scenario:
         world: IntersectionMap | None = None,
         vehicle: VehicleParams | None = None,
         robot: RobotParams | None = None,
-    ) -> "Scenario":
+    ) -> Scenario:
         """Checks ranges, routes and spawn overlaps; raises ScenarioError naming the field."""
         world = world or arterial_map()
         vehicle = vehicle or VehicleParams()
@@ -139,7 +139,7 @@ class Scenario:
         return self
 
     @staticmethod
-    def from_json(data: dict) -> "Scenario":
+    def from_json(data: dict) -> Scenario:
         """Parses and validates; raises ScenarioError naming the first bad field."""
         if not isinstance(data, dict):
             raise ScenarioError("<root>", "a scenario file holds one JSON object")
@@ -183,7 +183,7 @@ class Scenario:
         return Scenario(tuple(agents), density=density, seed=seed, notes=notes).validate()
 
     @staticmethod
-    def load(path: str | Path) -> "Scenario":
+    def load(path: str | Path) -> Scenario:
         """Reads a scenario file; raises ScenarioError for malformed files."""
         try:
             text = Path(path).read_text()
@@ -217,9 +217,7 @@ def _check_index(where: str, value, n: int, what: str) -> None:
         raise ScenarioError(where, f"{what} {value} does not exist (valid: 0..{n - 1})")
 
 
-def spawn_pose(
-    spec: AgentSpec, world: IntersectionMap
-) -> tuple[tuple[float, float], float, float]:
+def spawn_pose(spec: AgentSpec, world: IntersectionMap) -> tuple[tuple[float, float], float, float]:
     """Entry position (m), heading (rad) and route length (m) of an agent."""
     if spec.kind == "vehicle":
         lane = world.lanes[spec.route]
@@ -230,9 +228,7 @@ def spawn_pose(
     return cor.end_xy_m, cor.heading_rad + math.pi, cor.length_m
 
 
-def _check_spawn_overlaps(
-    scen: Scenario, world: IntersectionMap, vehicle: VehicleParams, robot: RobotParams
-) -> None:
+def _check_spawn_overlaps(scen: Scenario, world: IntersectionMap, vehicle: VehicleParams, robot: RobotParams) -> None:
     """An agent may not enter where an earlier one still is.
 
     The earlier agent is taken to keep its initial speed along its route (the scenario's own

@@ -24,7 +24,9 @@ def _slice_batch(obj, index):
     def cut(v):
         return v[index] if isinstance(v, torch.Tensor) and v.dim() > 0 else v
 
-    return dataclasses.replace(obj, **{f.name: cut(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.metadata.get("batched", True)})
+    return dataclasses.replace(
+        obj, **{f.name: cut(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.metadata.get("batched", True)}
+    )
 
 
 def _batched(**kw):
@@ -69,7 +71,7 @@ class ScenarioBatch:
         """(B, N, 2) unit vector of travel."""
         return torch.stack((torch.cos(self.route_heading_rad), torch.sin(self.route_heading_rad)), -1)
 
-    def select(self, index) -> "ScenarioBatch":
+    def select(self, index) -> ScenarioBatch:
         return _slice_batch(self, index)
 
 
@@ -122,7 +124,7 @@ class SimState:
     def active(self) -> torch.Tensor:
         return self.status == ACTIVE
 
-    def select(self, index) -> "SimState":
+    def select(self, index) -> SimState:
         return _slice_batch(self, index)
 
     def validate(self, batch: ScenarioBatch, cfg: SimConfig) -> None:

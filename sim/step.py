@@ -95,9 +95,16 @@ class Stepper:
         zone_h = torch.stack((half[:, 0].expand_as(reach) + 0.5 * reach, half[:, 1].expand_as(reach)), -1)
         # (B, N, N): entry zone of i against the current box of j; entry box of i against that of j.
         vs_now = boxes_overlap(
-            zone_c[:, :, None], ehd[:, :, None], zone_h[:, :, None], state.pos_m[:, None], state.heading_rad[:, None], half[None, None]
+            zone_c[:, :, None],
+            ehd[:, :, None],
+            zone_h[:, :, None],
+            state.pos_m[:, None],
+            state.heading_rad[:, None],
+            half[None, None],
         )
-        vs_entry = boxes_overlap(entry[:, :, None], ehd[:, :, None], half[None, :, None], entry[:, None], ehd[:, None], half[None, None])
+        vs_entry = boxes_overlap(
+            entry[:, :, None], ehd[:, :, None], half[None, :, None], entry[:, None], ehd[:, None], half[None, None]
+        )
         n = due.shape[1]
         lower = torch.tril(torch.ones(n, n, dtype=torch.bool), diagonal=-1)
         blocked = (vs_now & state.active[:, None, :]).any(-1) | (vs_entry & due[:, None, :] & lower).any(-1)
@@ -132,7 +139,14 @@ class Stepper:
         v, r = cfg.vehicle, cfg.robot
         # 2. dynamics
         pos_v, hd_v, sp_v = vehicle_step(
-            state.pos_m, state.heading_rad, state.speed_mps, cmd[..., 0], cmd[..., 1], v.wheelbase_m, v.speed_max_mps, dt
+            state.pos_m,
+            state.heading_rad,
+            state.speed_mps,
+            cmd[..., 0],
+            cmd[..., 1],
+            v.wheelbase_m,
+            v.speed_max_mps,
+            dt,
         )
         s_r, sp_r = path_step(state.s_m, state.speed_mps, cmd[..., 0], r.speed_max_mps, dt)
         s_r = torch.minimum(s_r, batch.route_length_m)

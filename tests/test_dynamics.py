@@ -19,8 +19,16 @@ D = torch.float64
 
 def test_bicycle_straight_golden():
     # No steering, v = 10 m/s, a = 2 m/s^2 over 0.1 s: v+ = 10.2, moves (10 + 10.2) / 2 * 0.1 = 1.01 m.
-    pos, hd, v = vehicle_step(torch.zeros(2, dtype=D), torch.tensor(0.0, dtype=D), torch.tensor(10.0, dtype=D),
-                              torch.tensor(2.0, dtype=D), torch.tensor(0.0, dtype=D), 2.9, 13.89, 0.1)
+    pos, hd, v = vehicle_step(
+        torch.zeros(2, dtype=D),
+        torch.tensor(0.0, dtype=D),
+        torch.tensor(10.0, dtype=D),
+        torch.tensor(2.0, dtype=D),
+        torch.tensor(0.0, dtype=D),
+        2.9,
+        13.89,
+        0.1,
+    )
     assert float(v) == pytest.approx(10.2)
     assert pos.tolist() == pytest.approx([1.01, 0.0])
     assert float(hd) == 0.0
@@ -29,18 +37,42 @@ def test_bicycle_straight_golden():
 def test_bicycle_turn_golden():
     # delta = 0.6: beta = atan(0.5 tan 0.6) = 0.32969 rad; v = 10 constant;
     # yaw rate = v / 1.45 * sin(beta) = 2.2383 rad/s -> heading after 0.1 s = 0.22383 rad.
-    _, hd, _ = vehicle_step(torch.zeros(2, dtype=D), torch.tensor(0.0, dtype=D), torch.tensor(10.0, dtype=D),
-                            torch.tensor(0.0, dtype=D), torch.tensor(0.6, dtype=D), 2.9, 13.89, 0.1)
+    _, hd, _ = vehicle_step(
+        torch.zeros(2, dtype=D),
+        torch.tensor(0.0, dtype=D),
+        torch.tensor(10.0, dtype=D),
+        torch.tensor(0.0, dtype=D),
+        torch.tensor(0.6, dtype=D),
+        2.9,
+        13.89,
+        0.1,
+    )
     beta = math.atan(0.5 * math.tan(0.6))
     assert float(hd) == pytest.approx(10.0 / 1.45 * math.sin(beta) * 0.1)
 
 
 def test_speed_clamped_at_bounds():
-    _, _, v = vehicle_step(torch.zeros(2, dtype=D), torch.tensor(0.0, dtype=D), torch.tensor(13.0, dtype=D),
-                           torch.tensor(4.0, dtype=D), torch.tensor(0.0, dtype=D), 2.9, 13.89, 0.1)
+    _, _, v = vehicle_step(
+        torch.zeros(2, dtype=D),
+        torch.tensor(0.0, dtype=D),
+        torch.tensor(13.0, dtype=D),
+        torch.tensor(4.0, dtype=D),
+        torch.tensor(0.0, dtype=D),
+        2.9,
+        13.89,
+        0.1,
+    )
     assert float(v) == pytest.approx(13.4)  # 13 + 4 * 0.1
-    _, _, v = vehicle_step(torch.zeros(2, dtype=D), torch.tensor(0.0, dtype=D), torch.tensor(0.3, dtype=D),
-                           torch.tensor(-8.0, dtype=D), torch.tensor(0.0, dtype=D), 2.9, 13.89, 0.1)
+    _, _, v = vehicle_step(
+        torch.zeros(2, dtype=D),
+        torch.tensor(0.0, dtype=D),
+        torch.tensor(0.3, dtype=D),
+        torch.tensor(-8.0, dtype=D),
+        torch.tensor(0.0, dtype=D),
+        2.9,
+        13.89,
+        0.1,
+    )
     assert float(v) == 0.0
 
 

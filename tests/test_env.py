@@ -69,10 +69,12 @@ def test_reset_at_resets_one_index_only():
 def test_spawn_waits_for_clear_entry():
     # Two robots on one corridor, the second due 0.1 s after the first. The first is stopped by
     # the actions, so the second must wait until the first has moved on.
-    scen = Scenario((
-        AgentSpec("robot", 0.0, 0, 1, 1.0),
-        AgentSpec("robot", 1.5, 0, 1, 1.0),
-    ))
+    scen = Scenario(
+        (
+            AgentSpec("robot", 0.0, 0, 1, 1.0),
+            AgentSpec("robot", 1.5, 0, 1, 1.0),
+        )
+    )
     env = IntersectionEnv(SimConfig(lidar_beams=0), n_vehicles=0, n_robots=2, dtype=D)
     env.reset([scen])
     stop = torch.tensor([[[-1.0, 0.0], [0.0, 0.0]]], dtype=D)

@@ -16,8 +16,14 @@ def _hard_left_step():
     # A vehicle at 13.89 m/s with full left steering (0.6 rad) for one 0.1 s step.
     d = torch.float64
     pos, hd, _ = vehicle_step(
-        torch.zeros(2, dtype=d), torch.tensor(0.0, dtype=d), torch.tensor(13.89, dtype=d),
-        torch.tensor(0.0, dtype=d), torch.tensor(0.6, dtype=d), 2.9, 13.89, 0.1,
+        torch.zeros(2, dtype=d),
+        torch.tensor(0.0, dtype=d),
+        torch.tensor(13.89, dtype=d),
+        torch.tensor(0.0, dtype=d),
+        torch.tensor(0.6, dtype=d),
+        2.9,
+        13.89,
+        0.1,
     )
     return (0.0, 0.0, 0.0), (float(pos[0]), float(pos[1]), float(hd))
 

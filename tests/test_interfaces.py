@@ -15,8 +15,21 @@ def test_parallel_api():
 
 
 def test_simulate_cli_writes_metrics(tmp_path, capsys):
-    rc = main(["simulate", "--scenario", "light", "--episodes", "3", "--controller", "scripted", "--out", str(tmp_path),
-               "--render", "png"])
+    rc = main(
+        [
+            "simulate",
+            "--scenario",
+            "light",
+            "--episodes",
+            "3",
+            "--controller",
+            "scripted",
+            "--out",
+            str(tmp_path),
+            "--render",
+            "png",
+        ]
+    )
     assert rc == 0
     m = json.loads((tmp_path / "metrics.json").read_text())
     for key in ("collision_rate", "vr_collision_rate", "success_rate", "avg_delay_s", "energy_kwh_per_100km"):
@@ -35,8 +48,20 @@ def test_scenario_cli_and_bad_file_exit_2(tmp_path):
     bad.write_text(json.dumps(data))
     out = tmp_path / "never"
     proc = subprocess.run(
-        [sys.executable, "-m", "dmps_verify.cli", "simulate", "--scenario", str(bad), "--episodes", "1", "--out", str(out)],
-        capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "dmps_verify.cli",
+            "simulate",
+            "--scenario",
+            str(bad),
+            "--episodes",
+            "1",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
     )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
