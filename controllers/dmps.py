@@ -1,0 +1,181 @@
+"""DMPS: differentiable model predictive safety (paper Sec. III-B/C, DESIGN.md section 6).
+
+Encoder, latent dynamics and a non-negative safety critic:
+
+    z_0 = phi(o),    z_{k+1} = f(z_k, a),    c(z) >= 0,    C(o, a) = max_{k=1..H} c(z_k)
+
+The future action is held at ``a`` over the horizon (our choice; the paper is silent). The
+correction is one projected gradient step in normalised action units (paper Eq. 11):
+
+    a' = clip(a - alpha * m * dC/da, -1, 1)
+
+with ``m`` the mask of the action components the agent uses (a robot's second component is
+unused). ``dC/da`` is the backpropagation through the unrolled model (paper Eq. 10).
+
+Training (``dmps_losses``): a self-supervised latent consistency loss,
+``|| f(z_t, a_t) - sg(phi(o_{t+1})) ||^2`` unrolled over the executed actions, plus regression of
+``c`` at every predicted latent state onto the simulator's ground-truth cost
+(``sim.safety.safety_cost``) at the matching future step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class DMPSConfig:
+    """Sizes and step of the DMPS safety layer."""
+
+    obs_dim: int
+    """Observation size (``sim.spaces.obs_dim``)."""
+    act_dim: int = 2
+    """Action size in normalised units (vehicles use 2, robots 1 of them)."""
+    latent_dim: int = 64
+    """Size of z. The paper uses 256 (``PAPER_PRESET``)."""
+    hidden_dim: int = 64
+    """Width of the hidden layer of each MLP."""
+    horizon: int = 10
+    """H, the number of predicted steps the cost is max-pooled over."""
+    alpha: float = 0.3
+    """Step size of the correction, in normalised action units per unit of dC/da."""
+
+    def __post_init__(self) -> None:
+        for name in ("obs_dim", "act_dim", "latent_dim", "hidden_dim", "horizon"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DMPSConfig.{name} must be >= 1")
+        if self.alpha < 0:
+            raise ValueError("DMPSConfig.alpha must be >= 0")
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+PAPER_PRESET = {"latent_dim": 256, "hidden_dim": 256, "horizon": 10}
+"""The paper's sizes (latent 256, H = 10)."""
+
+
+@dataclass(frozen=True)
+class CorrectionResult:
+    """One DMPS correction, batched over leading dimensions (...)."""
+
+    nominal: torch.Tensor
+    """(..., A) the policy's action, normalised units."""
+    corrected: torch.Tensor
+    """(..., A) the corrected action, normalised units, within [-1, 1]."""
+    cost: torch.Tensor
+    """(...) C at the nominal action."""
+    grad: torch.Tensor
+    """(..., A) dC/da at the nominal action (masked components are zero)."""
+    step_costs: torch.Tensor
+    """(..., H) c(z_k) for k = 1..H at the nominal action."""
+    alpha: float
+
+
+class DMPSModel(nn.Module):
+    """phi, f and c as small MLPs (tanh, so the cost is smooth in the action)."""
+
+    def __init__(self, cfg: DMPSConfig):
+        super().__init__()
+        self.cfg = cfg
+        h, z = cfg.hidden_dim, cfg.latent_dim
+        self.encoder = nn.Sequential(nn.LayerNorm(cfg.obs_dim), nn.Linear(cfg.obs_dim, h), nn.Tanh(), nn.Linear(h, z))
+        self.dyn_in = nn.Linear(z + cfg.act_dim, h)
+        self.dyn_out = nn.Linear(h, z)
+        self.critic = nn.Sequential(nn.Linear(z, h), nn.Tanh(), nn.Linear(h, 1), nn.Softplus())
+
+    def step(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """z' = z + W_o tanh(W_i [z, a] + b_i) + b_o (a residual latent step)."""
+        return z + self.dyn_out(torch.tanh(self.dyn_in(torch.cat((z, a), -1))))
+
+    def step_costs(self, obs: torch.Tensor, action: torch.Tensor, horizon: int | None = None) -> torch.Tensor:
+        """(..., H) c(z_k), k = 1..H, with the action held."""
+        z = self.encoder(obs)
+        costs = []
+        for _ in range(horizon or self.cfg.horizon):
+            z = self.step(z, action)
+            costs.append(self.critic(z)[..., 0])
+        return torch.stack(costs, -1)
+
+    def trajectory_cost(self, obs: torch.Tensor, action: torch.Tensor, horizon: int | None = None) -> torch.Tensor:
+        """(...) C = max_k c(z_k)."""
+        return self.step_costs(obs, action, horizon).amax(-1)
+
+
+def cost_and_grad(
+    model: DMPSModel, obs: torch.Tensor, action: torch.Tensor, mask: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """C, dC/da (masked) and the per-step costs at ``action`` (normalised units)."""
+    with torch.enable_grad():
+        a = action.detach().requires_grad_(True)
+        steps = model.step_costs(obs.detach(), a)
+        cost = steps.amax(-1)
+        (grad,) = torch.autograd.grad(cost.sum(), a)
+    if mask is not None:
+        grad = grad * mask
+    return cost.detach(), grad, steps.detach()
+
+
+def correct(
+    model: DMPSModel,
+    obs: torch.Tensor,
+    action: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    alpha: float | None = None,
+) -> CorrectionResult:
+    """The one-step projected gradient correction a' = clip(a - alpha * dC/da, -1, 1).
+
+    Args:
+        obs: (..., O) observations; action: (..., A) nominal actions in normalised units.
+        mask: (..., A) or (A,) 1 for the components the agent uses.
+        alpha: step size; default the model's.
+    """
+    alpha = model.cfg.alpha if alpha is None else alpha
+    cost, grad, steps = cost_and_grad(model, obs, action, mask)
+    corrected = (action - alpha * grad).clamp(-1.0, 1.0)
+    if mask is not None:
+        corrected = torch.where(mask > 0, corrected, action)
+    return CorrectionResult(action.detach(), corrected.detach(), cost, grad, steps, alpha)
+
+
+def dmps_losses(
+    model: DMPSModel, obs: torch.Tensor, actions: torch.Tensor, target_cost: torch.Tensor, valid: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """Training losses on sequences.
+
+    Args:
+        obs: (T + H + 1, M, O) observations of M agents along consecutive steps.
+        actions: (T + H, M, A) executed actions, normalised units.
+        target_cost: (T + H + 1, M) ground-truth cost at each step.
+        valid: (T + H + 1, M) the agent is active at that step (an agent's later steps are
+            invalid once it has ended).
+
+    Returns:
+        ``consistency`` and ``critic`` losses (means over valid entries) and their sum ``total``.
+    """
+    h = model.cfg.horizon
+    t_len = obs.shape[0] - h - 1
+    if t_len < 1:
+        raise ValueError("need at least horizon + 2 steps")
+    z_all = model.encoder(obs)  # (T+H+1, M, Z)
+    target_z = z_all.detach()
+    z = z_all[:t_len]
+    cons, crit, n_c, n_k = 0.0, 0.0, 0.0, 0.0
+    c0 = model.critic(z)[..., 0]
+    v0 = valid[:t_len].float()
+    crit = crit + ((c0 - target_cost[:t_len]).square() * v0).sum()
+    n_k = n_k + v0.sum()
+    alive = valid[:t_len].clone()
+    for k in range(1, h + 1):
+        z = model.step(z, actions[k - 1 : k - 1 + t_len])
+        alive = alive & valid[k : k + t_len]
+        w = alive.float()
+        cons = cons + ((z - target_z[k : k + t_len]).square().mean(-1) * w).sum()
+        crit = crit + ((model.critic(z)[..., 0] - target_cost[k : k + t_len]).square() * w).sum()
+        n_c, n_k = n_c + w.sum(), n_k + w.sum()
+    cons = cons / n_c.clamp_min(1.0)
+    crit = crit / n_k.clamp_min(1.0)
+    return {"consistency": cons, "critic": crit, "total": cons + crit}

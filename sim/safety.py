@@ -1,0 +1,35 @@
+"""Ground-truth safety cost from the simulator, the regression target of DMPS's critic.
+
+For agent i with partners j (both active), with d_ij the exact signed distance between
+footprints and the pair-type weights and safe distances of ``sim.reward.pair_weights``:
+
+    cost_i = max_j  w_ij * relu(1 - d_ij / d_safe,ij)
+
+It is 0 when every partner is beyond its safe distance, w_ij when the footprints touch, and
+larger on overlap. Vehicle-robot pairs weigh most (asymmetric vulnerability).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from sim.config import RewardConfig
+from sim.geometry import pairwise_signed_distance
+from sim.reward import pair_weights
+
+
+def safety_cost(
+    pos_m: torch.Tensor,
+    heading_rad: torch.Tensor,
+    half_extent_m: torch.Tensor,
+    active: torch.Tensor,
+    is_vehicle: torch.Tensor,
+    cfg: RewardConfig | None = None,
+) -> torch.Tensor:
+    """(B, N) separation-based cost of each agent's current situation (0 for inactive agents)."""
+    cfg = cfg or RewardConfig()
+    w, d_safe = pair_weights(is_vehicle, cfg, pos_m.dtype)
+    sd = pairwise_signed_distance(pos_m, heading_rad, half_extent_m)  # (B, N, N)
+    both = active[:, :, None] & active[:, None, :]
+    c = torch.where(both, w * torch.relu(1.0 - sd / d_safe), 0.0)
+    return c.amax(-1)
