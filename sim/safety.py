@@ -30,6 +30,9 @@ def safety_cost(
     cfg = cfg or RewardConfig()
     w, d_safe = pair_weights(is_vehicle, cfg, pos_m.dtype)
     sd = pairwise_signed_distance(pos_m, heading_rad, half_extent_m)  # (B, N, N)
-    both = active[:, :, None] & active[:, None, :]
-    c = torch.where(both, w * torch.relu(1.0 - sd / d_safe), 0.0)
-    return c.amax(-1)
+    return cost_from_distances(sd, active[:, :, None] & active[:, None, :], w, d_safe)
+
+
+def cost_from_distances(sd: torch.Tensor, both: torch.Tensor, w: torch.Tensor, d_safe: torch.Tensor) -> torch.Tensor:
+    """The cost from precomputed (B, N, N) signed distances and the mask of active pairs."""
+    return torch.where(both, w * torch.relu(1.0 - sd / d_safe), 0.0).amax(-1)

@@ -26,6 +26,7 @@ from sim.dynamics import path_pose, path_step, vehicle_step
 from sim.geometry import box_corners, boxes_overlap, pairwise_signed_distance
 from sim.map import ROAD_EDGE_Y_M
 from sim.reward import pair_weights, reward_terms
+from sim.safety import cost_from_distances
 from sim.spaces import normalize_action, slot_action_bounds
 from sim.state import ACTIVE, COLLIDED, FINISHED, OFFROAD, WAITING, ScenarioBatch, SimState
 
@@ -47,6 +48,9 @@ class StepInfo:
     """(B,) the episode is over."""
     clipped: torch.Tensor
     """(B,) action components clipped this step."""
+    safety_cost: torch.Tensor
+    """(B, N) ground-truth separation cost after the step (``sim.safety``), 0 for agents that
+    did not act."""
 
     @property
     def total_reward(self) -> torch.Tensor:
@@ -238,5 +242,12 @@ class Stepper:
         )
         # 5. spawn for the next step
         new = self.spawn(batch, new, running)
-        info = StepInfo(reward=terms, acted=acted, min_pair_distance_m=min_sd, done=self.done(new), clipped=n_clipped)
+        info = StepInfo(
+            reward=terms,
+            acted=acted,
+            min_pair_distance_m=min_sd,
+            done=self.done(new),
+            clipped=n_clipped,
+            safety_cost=cost_from_distances(sd, both, self.weights, self.safe_m),
+        )
         return new, info

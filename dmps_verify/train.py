@@ -1,0 +1,478 @@
+"""MAPPO training of every variant on the vectorised simulator, with checkpoints and resume.
+
+One iteration: a rollout of ``rollout_len`` steps in ``num_envs`` scenarios (finished scenarios
+restart with the next generated one), GAE on de-normalised values, then ``epochs`` passes of
+clipped PPO over ``minibatches`` minibatches per class, and (DMPS variants) an update of the
+latent model and critic on the same rollout.
+
+DMPS feedback to the actor (the documented loss term): for the DMPS variants the actor loss
+gets ``safety_coef * mean C(o, mu(o))``, the learned trajectory cost of the policy's mean action,
+with the model frozen for that term. Its gradient is DMPS's own dC/da pushed through the actor,
+so the policy learns to propose actions that need less correction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from controllers.action_mask import (
+    ROBOT_BRAKE_INDEX,
+    VEHICLE_BRAKE_INDEX,
+    action_mask,
+    robot_actions,
+    vehicle_actions,
+)
+from controllers.dmps import DMPSConfig, DMPSModel, correct, dmps_losses
+from controllers.policy import CategoricalActor, Critic, GaussianActor, ValueNorm
+from controllers.variants import VARIANTS, sim_config_for, variant_spec
+from dmps_verify import checkpoint
+from sim.config import SimConfig
+from sim.env import IntersectionEnv
+from sim.scenario import DENSITIES, generate
+from sim.spaces import PROPRIO_FEATURES, denormalize_action, normalize_action
+
+N_PROPRIO = len(PROPRIO_FEATURES)
+
+
+@dataclass(frozen=True)
+class TrainArgs:
+    """Settings of one training run (CleanRL style: one docstring per field)."""
+
+    variant: str = "dmps"
+    """One of vanilla, rs, am, dmps, dmps-no-pred, dmps-no-grad."""
+    steps: int = 50_000_000
+    """Budget in agent-steps: slots x scenarios x simulated steps."""
+    seed: int = 0
+    out: str = "runs/train"
+    num_envs: int = 64
+    rollout_len: int = 64
+    density: str = "dense"
+    lr: float = 3e-4
+    epochs: int = 5
+    minibatches: int = 4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    ent_coef: float = 0.003
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    hidden: int = 128
+    lidar_beams: int = 32
+    dmps_latent: int = 64
+    """Latent size of the shipped DMPS model (the paper's 256 is ``--dmps-latent 256``)."""
+    dmps_hidden: int = 64
+    dmps_alpha: float = 0.3
+    dmps_lr: float = 1e-3
+    safety_coef: float = 0.5
+    """Weight of the actor's predicted-cost term (DMPS variants)."""
+    fixed_push: float = 0.5
+    """dmps-no-grad: normalised braking added when C exceeds ``push_threshold``."""
+    push_threshold: float = 0.3
+    checkpoint_every: int = 10
+    """Iterations between checkpoints."""
+    compile: bool = False
+    """Compile the simulator's heavy kernels."""
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"TrainArgs.variant: unknown {self.variant!r} (known: {', '.join(VARIANTS)})")
+        if self.density not in DENSITIES:
+            raise ValueError(f"TrainArgs.density: unknown {self.density!r}")
+        for name in ("steps", "num_envs", "rollout_len", "epochs", "minibatches", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainArgs.{name} must be >= 1")
+
+
+class Agents(nn.Module):
+    """Everything trained: per-class actors and critics, value norms, and the DMPS model."""
+
+    def __init__(self, args: TrainArgs, obs_dim: int, n_slots: int, discrete: bool, horizon: int):
+        super().__init__()
+        g = n_slots * N_PROPRIO
+        self.discrete = discrete
+        if discrete:
+            self.actor_v = CategoricalActor(obs_dim, len(vehicle_actions()), args.hidden)
+            self.actor_r = CategoricalActor(obs_dim, len(robot_actions()), args.hidden)
+        else:
+            self.actor_v = GaussianActor(obs_dim, 2, args.hidden)
+            self.actor_r = GaussianActor(obs_dim, 1, args.hidden)
+        self.critic_v = Critic(obs_dim, g, args.hidden)
+        self.critic_r = Critic(obs_dim, g, args.hidden)
+        self.vnorm_v, self.vnorm_r = ValueNorm(), ValueNorm()
+        self.dmps_cfg = DMPSConfig(
+            obs_dim=obs_dim, latent_dim=args.dmps_latent, hidden_dim=args.dmps_hidden, horizon=horizon,
+            alpha=args.dmps_alpha,
+        )
+        self.dmps = DMPSModel(self.dmps_cfg)
+
+
+def global_state(obs: torch.Tensor) -> torch.Tensor:
+    """(B, N, N * 14): every slot's proprioception, shared by all agents of a scenario."""
+    b, n, _ = obs.shape
+    return obs[..., :N_PROPRIO].reshape(b, 1, n * N_PROPRIO).expand(b, n, n * N_PROPRIO)
+
+
+@dataclass
+class Rollout:
+    obs: list
+    glob: list
+    act: list
+    """Policy outputs: normalised sample (continuous) or action index (discrete)."""
+    exec_norm: list
+    """Executed action, normalised units (after any safety correction)."""
+    logp: list
+    value: list
+    reward: list
+    acted: list
+    valid_next: list
+    cost: list
+    masks_v: list
+    masks_r: list
+    corrected: list
+
+
+class Trainer:
+    def __init__(self, args: TrainArgs):
+        self.args = args
+        self.spec = variant_spec(args.variant)
+        self.cfg = sim_config_for(self.spec, SimConfig(lidar_beams=args.lidar_beams))
+        torch.manual_seed(args.seed)
+        self.gen = torch.Generator().manual_seed(args.seed)
+        n_v, n_r = DENSITIES[args.density]
+        self.env = IntersectionEnv(self.cfg, n_v, n_r, compile=args.compile)
+        self.nv = n_v
+        horizon = self.spec.horizon
+        self.agents = Agents(args, self.env.obs_dim, self.env.n_slots, self.spec.discrete, horizon)
+        policy_params = [p for n, p in self.agents.named_parameters() if not n.startswith("dmps.")]
+        self.opt = torch.optim.Adam(policy_params, lr=args.lr, eps=1e-5)
+        self.dmps_opt = torch.optim.Adam(self.agents.dmps.parameters(), lr=args.dmps_lr)
+        self.low, self.high = self.env.stepper.low, self.env.stepper.high
+        self.mask = (self.high > self.low).float()  # (N, 2) used components
+        self.iteration = 0
+        self.agent_steps = 0
+        self.next_scenario = 0
+        self.history: list[dict] = []
+        self.wall_s = 0.0
+        self.episode_stats = {"agents": 0, "collided": 0, "finished": 0, "return_sum": 0.0}
+
+    # --- scenarios
+    def _scenario(self):
+        s = generate(self.args.density, self.args.seed * 1_000_003 + self.next_scenario)
+        self.next_scenario += 1
+        return s
+
+    def reset_all(self):
+        self.obs = self.env.reset([self._scenario() for _ in range(self.args.num_envs)])
+        self.ep_return = torch.zeros(self.args.num_envs, self.env.n_slots)
+
+    # --- acting
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor):
+        nv = self.nv
+        a = self.agents
+        glob = global_state(obs)
+        value = torch.cat((a.critic_v(obs[:, :nv], glob[:, :nv]), a.critic_r(obs[:, nv:], glob[:, nv:])), 1)
+        if self.spec.discrete:
+            mv, mr = action_mask(self.env.batch, self.env.state, self.cfg)
+            any_v, any_r = mv.any(-1, keepdim=True), mr.any(-1, keepdim=True)
+            dv = a.actor_v.dist(obs[:, :nv], mv | ~any_v)
+            dr = a.actor_r.dist(obs[:, nv:], mr | ~any_r)
+            iv, ir = dv.sample(), dr.sample()
+            logp = torch.cat((dv.log_prob(iv), dr.log_prob(ir)), 1)
+            # Every action forbidden: full braking, whatever was sampled.
+            iv_exec = torch.where(any_v[..., 0], iv, VEHICLE_BRAKE_INDEX)
+            ir_exec = torch.where(any_r[..., 0], ir, ROBOT_BRAKE_INDEX)
+            phys = torch.cat((vehicle_actions()[iv_exec], robot_actions()[ir_exec]), 1)
+            act = torch.cat((iv, ir), 1)
+            return act, phys, normalize_action(phys, self.low, self.high), logp, value, glob, (mv, mr), None
+        dv, dr = a.actor_v.dist(obs[:, :nv]), a.actor_r.dist(obs[:, nv:])
+        sv, sr = dv.sample(), dr.sample()
+        logp = torch.cat((dv.log_prob(sv).sum(-1), dr.log_prob(sr).sum(-1)), 1)
+        act = torch.cat((sv, torch.cat((sr, torch.zeros_like(sr)), -1)), 1)  # (B, N, 2) normalised
+        exec_norm = act.clamp(-1.0, 1.0)
+        corrected = None
+        if self.spec.correction != "none":
+            exec_norm, corrected = self._safety(obs, exec_norm)
+        phys = denormalize_action(exec_norm, self.low, self.high)
+        return act, phys, exec_norm, logp, value, glob, None, corrected
+
+    def _safety(self, obs: torch.Tensor, a: torch.Tensor):
+        active = self.env.state.active
+        if self.spec.correction == "gradient":
+            res = correct(self.agents.dmps, obs, a, self.mask)
+            out = res.corrected
+        else:  # fixed push: brake by a fixed amount when the predicted cost is high
+            cost = self.agents.dmps.trajectory_cost(obs, a)
+            push = torch.zeros_like(a)
+            push[..., 0] = -self.args.fixed_push
+            out = torch.where((cost > self.args.push_threshold)[..., None], (a + push).clamp(-1, 1), a)
+        out = torch.where(active[..., None], out, a)
+        moved = ((out - a).abs().sum(-1) > 1e-6) & active
+        return out, moved
+
+    # --- rollout
+    def rollout(self) -> Rollout:
+        r = Rollout(*[[] for _ in range(13)])
+        for _ in range(self.args.rollout_len):
+            obs = self.obs
+            act, phys, exec_norm, logp, value, glob, masks, corrected = self.act(obs)
+            res = self.env.step(phys)
+            acted = res.acted
+            self.ep_return += torch.where(acted, res.reward, 0.0)
+            next_obs = res.obs
+            valid_next = self.env.state.active.clone()
+            done_envs = torch.nonzero(res.done)[:, 0].tolist()
+            for i in done_envs:
+                self._log_episode(i)
+                next_obs = self.env.reset_at(i, self._scenario())
+                valid_next[i] = False  # the slot holds a new agent now
+                self.ep_return[i] = 0.0
+            for lst, v in zip(
+                (r.obs, r.glob, r.act, r.exec_norm, r.logp, r.value, r.reward, r.acted, r.valid_next, r.cost),
+                (obs, glob, act, exec_norm, logp, value, res.reward, acted, valid_next, res.info.safety_cost),
+            ):
+                lst.append(v)
+            if masks is not None:
+                r.masks_v.append(masks[0])
+                r.masks_r.append(masks[1])
+            if corrected is not None:
+                r.corrected.append(corrected)
+            self.obs = next_obs
+            self.agent_steps += self.args.num_envs * self.env.n_slots
+        self.last_obs = self.obs
+        return r
+
+    def _log_episode(self, i: int):
+        st = self.env.state
+        present = self.env.batch.present[i]
+        spawned = present & (st.spawn_step[i] >= 0)
+        s = self.episode_stats
+        s["agents"] += int(spawned.sum())
+        s["collided"] += int((st.status[i] == 3).sum())
+        s["finished"] += int((st.status[i] == 2).sum())
+        s["return_sum"] += float(self.ep_return[i][spawned].sum())
+
+    # --- learning
+    def gae(self, r: Rollout):
+        a = self.agents
+        nv = self.nv
+        with torch.no_grad():
+            glob = global_state(self.last_obs)
+            last_v = torch.cat(
+                (a.critic_v(self.last_obs[:, :nv], glob[:, :nv]), a.critic_r(self.last_obs[:, nv:], glob[:, nv:])), 1
+            )
+        values = torch.stack(r.value)  # normalised
+        denorm = torch.cat((a.vnorm_v.denormalize(values[..., :nv]), a.vnorm_r.denormalize(values[..., nv:])), -1)
+        last = torch.cat((a.vnorm_v.denormalize(last_v[:, :nv]), a.vnorm_r.denormalize(last_v[:, nv:])), -1)
+        rewards, acted = torch.stack(r.reward), torch.stack(r.acted)
+        cont = torch.stack(r.valid_next).float()
+        t_len = rewards.shape[0]
+        adv = torch.zeros_like(rewards)
+        gae = torch.zeros_like(last)
+        for t in reversed(range(t_len)):
+            nxt = last if t == t_len - 1 else denorm[t + 1]
+            delta = rewards[t] + self.args.gamma * nxt * cont[t] - denorm[t]
+            gae = delta + self.args.gamma * self.args.gae_lambda * cont[t] * gae
+            gae = torch.where(acted[t], gae, 0.0)
+            adv[t] = gae
+        returns = adv + denorm
+        return adv, returns, acted
+
+    def update(self, r: Rollout) -> dict:
+        args, a, nv = self.args, self.agents, self.nv
+        adv, returns, acted = self.gae(r)
+        obs, glob = torch.stack(r.obs), torch.stack(r.glob)
+        act, logp_old = torch.stack(r.act), torch.stack(r.logp)
+        values_old = torch.stack(r.value)
+        stats = {}
+        groups = [("v", slice(0, nv), a.actor_v, a.critic_v, a.vnorm_v), ("r", slice(nv, None), a.actor_r, a.critic_r, a.vnorm_r)]
+        batches = []
+        for tag, sl, actor, critic, vnorm in groups:
+            m = acted[:, :, sl]
+            if not m.any():
+                continue
+            vnorm.update(returns[:, :, sl][m])
+            g = {
+                "obs": obs[:, :, sl][m], "glob": glob[:, :, sl][m], "adv": adv[:, :, sl][m],
+                "ret": vnorm.normalize(returns[:, :, sl][m]), "logp": logp_old[:, :, sl][m],
+                "v_old": values_old[:, :, sl][m],
+            }
+            g["act"] = act[:, :, sl][m]
+            if self.spec.discrete:
+                masks = torch.stack(r.masks_v if tag == "v" else r.masks_r)[m]
+                g["valid"] = masks | ~masks.any(-1, keepdim=True)
+            g["adv"] = (g["adv"] - g["adv"].mean()) / (g["adv"].std() + 1e-8)
+            batches.append((tag, actor, critic, g))
+        for _ in range(args.epochs):
+            perms = {tag: torch.randperm(len(g["adv"]), generator=self.gen) for tag, _, _, g in batches}
+            for k in range(args.minibatches):
+                loss = 0.0
+                for tag, actor, critic, g in batches:
+                    idx = perms[tag].chunk(args.minibatches)[k]
+                    o, gl = g["obs"][idx], g["glob"][idx]
+                    if self.spec.discrete:
+                        dist = actor.dist(o, g["valid"][idx])
+                        lp = dist.log_prob(g["act"][idx])
+                        ent = dist.entropy().mean()
+                    else:
+                        dist = actor.dist(o)
+                        dim = 2 if tag == "v" else 1
+                        lp = dist.log_prob(g["act"][idx][:, :dim]).sum(-1)
+                        ent = dist.entropy().sum(-1).mean()
+                    ratio = (lp - g["logp"][idx]).exp()
+                    ad = g["adv"][idx]
+                    pg = -torch.minimum(ratio * ad, ratio.clamp(1 - args.clip, 1 + args.clip) * ad).mean()
+                    v = critic(o, gl)
+                    v_clip = g["v_old"][idx] + (v - g["v_old"][idx]).clamp(-args.clip, args.clip)
+                    ret = g["ret"][idx]
+                    huber = nn.functional.huber_loss
+                    vl = torch.maximum(huber(v, ret, reduction="none", delta=10.0), huber(v_clip, ret, reduction="none", delta=10.0)).mean()
+                    loss = loss + pg + args.vf_coef * vl - args.ent_coef * ent
+                    stats[f"{tag}/policy_loss"] = float(pg)
+                    stats[f"{tag}/value_loss"] = float(vl)
+                    stats[f"{tag}/entropy"] = float(ent)
+                    stats[f"{tag}/clip_frac"] = float(((ratio - 1).abs() > args.clip).float().mean())
+                    if self.spec.uses_dmps_model and not self.spec.discrete and self.iteration > 0:
+                        mean = actor.mean(o)
+                        if tag == "r":
+                            mean = torch.cat((mean, torch.zeros_like(mean)), -1)
+                        for p in a.dmps.parameters():
+                            p.requires_grad_(False)
+                        c = a.dmps.trajectory_cost(o, mean.clamp(-1, 1)).mean()
+                        for p in a.dmps.parameters():
+                            p.requires_grad_(True)
+                        loss = loss + args.safety_coef * c
+                        stats[f"{tag}/predicted_cost"] = float(c)
+                self.opt.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_([p for grp in self.opt.param_groups for p in grp["params"]], args.max_grad_norm)
+                self.opt.step()
+        if self.spec.uses_dmps_model:
+            stats.update(self.update_dmps(r))
+        return stats
+
+    def update_dmps(self, r: Rollout) -> dict:
+        """Latent consistency and critic regression on this rollout's sequences."""
+        obs = torch.stack(r.obs + [self.last_obs])  # (T+1, B, N, O)
+        t1, b, n, o = obs.shape
+        acts = torch.stack(r.exec_norm)
+        cost = torch.stack(r.cost)  # cost after step t, i.e. at obs t+1
+        valid = torch.stack([r.acted[0]] + r.valid_next)  # valid of obs t
+        target = torch.cat((torch.zeros(1, b, n), cost), 0)  # obs 0 has no measured cost: masked below
+        valid = valid.clone()
+        valid[0] = False
+        out = {}
+        for _ in range(2):
+            losses = dmps_losses(
+                self.agents.dmps, obs.reshape(t1, b * n, o), acts.reshape(t1 - 1, b * n, 2),
+                target.reshape(t1, b * n), valid.reshape(t1, b * n),
+            )
+            self.dmps_opt.zero_grad()
+            losses["total"].backward()
+            nn.utils.clip_grad_norm_(self.agents.dmps.parameters(), 1.0)
+            self.dmps_opt.step()
+        out["dmps/consistency"] = float(losses["consistency"])
+        out["dmps/critic"] = float(losses["critic"])
+        if r.corrected:
+            acted = torch.stack(r.acted)
+            out["dmps/corrected_share"] = float(torch.stack(r.corrected)[acted].float().mean())
+        return out
+
+    # --- checkpoints
+    def state(self) -> dict:
+        return {
+            "agents": self.agents.state_dict(),
+            "opt": self.opt.state_dict(),
+            "dmps_opt": self.dmps_opt.state_dict(),
+            "gen": self.gen.get_state(),
+            "torch_rng": torch.get_rng_state(),
+        }
+
+    def info(self) -> dict:
+        return {
+            "args": dataclasses.asdict(self.args),
+            "dmps": self.agents.dmps_cfg.to_json(),
+            "obs_dim": self.env.obs_dim,
+            "n_vehicles": self.nv,
+            "n_slots": self.env.n_slots,
+            "iteration": self.iteration,
+            "agent_steps": self.agent_steps,
+            "next_scenario": self.next_scenario,
+            "wall_s": self.wall_s,
+            "history": self.history,
+            "episode_stats": self.episode_stats,
+        }
+
+    def save(self, name: str = "latest") -> Path:
+        return checkpoint.save(self.args.out, name, self.state(), self.info())
+
+    def restore(self, name: str = "latest") -> None:
+        state, info = checkpoint.load(self.args.out, name)
+        self.agents.load_state_dict(state["agents"])
+        self.opt.load_state_dict(state["opt"])
+        self.dmps_opt.load_state_dict(state["dmps_opt"])
+        self.gen.set_state(state["gen"])
+        torch.set_rng_state(state["torch_rng"])
+        for key in ("iteration", "agent_steps", "next_scenario", "wall_s", "history", "episode_stats"):
+            setattr(self, key, info[key])
+
+
+def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None] | None = None) -> Trainer:
+    """Trains until ``args.steps`` agent-steps; checkpoints every few iterations and at the end."""
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tr = Trainer(args)
+    if resume and (out / "latest.json").exists():
+        tr.restore()
+    (out / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2))
+    writer = None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out / "tb"))
+    except ImportError:  # pragma: no cover
+        pass
+    tr.reset_all()
+    while tr.agent_steps < args.steps:
+        t0 = time.perf_counter()
+        roll = tr.rollout()
+        stats = tr.update(roll)
+        tr.iteration += 1
+        tr.wall_s += time.perf_counter() - t0
+        s = tr.episode_stats
+        n = max(s["agents"], 1)
+        row = {
+            "iteration": tr.iteration,
+            "agent_steps": tr.agent_steps,
+            "wall_s": round(tr.wall_s, 2),
+            "episode_agents": s["agents"],
+            "collision_rate": 100.0 * s["collided"] / n if s["agents"] else math.nan,
+            "success_rate": 100.0 * s["finished"] / n if s["agents"] else math.nan,
+            "mean_return": s["return_sum"] / n if s["agents"] else math.nan,
+            "step_reward": float(torch.stack(roll.reward)[torch.stack(roll.acted)].mean()),
+            **stats,
+        }
+        tr.history.append(row)
+        tr.episode_stats = {"agents": 0, "collided": 0, "finished": 0, "return_sum": 0.0}
+        if writer is not None:
+            for k, v in row.items():
+                if isinstance(v, (int, float)) and k != "iteration" and math.isfinite(v):
+                    writer.add_scalar(k, v, tr.agent_steps)
+        if progress:
+            progress(row)
+        if tr.iteration % args.checkpoint_every == 0:
+            tr.save()
+    tr.save()
+    tr.save("final")
+    if writer is not None:
+        writer.close()
+    return tr
