@@ -118,8 +118,9 @@ def action_mask(batch, state, cfg: SimConfig, params: MaskParams = MaskParams())
         is_veh_rows = rows.start == 0
         for step in range(1, params.horizon + 1):
             if is_veh_rows:
-                pos, hd, sp = vehicle_step(pos, hd, sp, acts[:, 0], acts[:, 1], cfg.vehicle.wheelbase_m,
-                                           cfg.vehicle.speed_max_mps, cfg.dt_s)
+                pos, hd, sp = vehicle_step(
+                    pos, hd, sp, acts[:, 0], acts[:, 1], cfg.vehicle.wheelbase_m, cfg.vehicle.speed_max_mps, cfg.dt_s
+                )
             else:
                 v_next = (sp + acts[:, 0] * cfg.dt_s).clamp(0.0, cfg.robot.speed_max_mps)
                 move = 0.5 * (sp + v_next) * cfg.dt_s

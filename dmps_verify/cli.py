@@ -16,6 +16,12 @@ from rich.table import Table
 from sim.scenario import DENSITIES, ScenarioError
 
 console = Console()
+
+
+class UsageError(Exception):
+    """Invalid settings given on the command line (exit code 2)."""
+
+
 err_console = Console(stderr=True)
 
 
@@ -127,6 +133,52 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_train(args) -> int:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from dmps_verify.train import TrainArgs, train
+
+    try:
+        targs = TrainArgs(
+            variant=args.variant,
+            steps=args.steps,
+            seed=args.seed,
+            out=args.out,
+            num_envs=args.num_envs,
+            rollout_len=args.rollout_len,
+            density=args.density,
+            compile=args.compile,
+            dmps_latent=args.dmps_latent,
+            checkpoint_every=args.checkpoint_every,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    columns = (
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>5.1f}%"),
+        TextColumn("{task.fields[stats]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=err_console) as bar:
+        task = bar.add_task(f"train {args.variant} s{args.seed}", total=args.steps, stats="")
+
+        def show(row):
+            stats = (
+                f"reward/step {row['step_reward']:+.3f}  collision {row['collision_rate']:.1f}%"
+                f"  success {row['success_rate']:.1f}%"
+            )
+            bar.update(task, completed=min(row["agent_steps"], args.steps), stats=stats)
+
+        tr = train(targs, resume=args.resume, progress=show)
+    console.print(
+        f"trained {args.variant} seed {args.seed}: {tr.agent_steps:,} agent-steps, {tr.iteration} iterations, "
+        f"{tr.wall_s:.0f} s; checkpoint {Path(args.out) / 'final.safetensors'}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dmps-verify", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -141,6 +193,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--lidar-beams", type=int, default=32)
     s.add_argument("--render", choices=("gif", "png"), help="render episode 0")
     s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("train", help="train a MAPPO variant (checkpoints, --resume)")
+    s.add_argument("--variant", default="dmps", help="vanilla, rs, am, dmps, dmps-no-pred, dmps-no-grad")
+    s.add_argument("--steps", type=int, default=50_000_000, help="agent-steps budget")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", default="runs/train")
+    s.add_argument("--num-envs", type=int, default=64)
+    s.add_argument("--rollout-len", type=int, default=64)
+    s.add_argument("--density", default="dense", choices=tuple(DENSITIES))
+    s.add_argument("--dmps-latent", type=int, default=64)
+    s.add_argument("--checkpoint-every", type=int, default=10, help="iterations between checkpoints")
+    s.add_argument("--compile", action="store_true", help="compile the simulator kernels")
+    s.add_argument("--resume", action="store_true", help="continue from OUT/latest if present")
+    s.set_defaults(func=cmd_train)
 
     s = sub.add_parser("scenario", help="write a generated scenario file to start from")
     s.add_argument("--density", default="dense", choices=tuple(DENSITIES))
@@ -165,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check_args(args) -> None:
-    for name in ("episodes", "batch_size", "steps", "repeats"):
+    for name in ("episodes", "batch_size", "steps", "repeats", "num_envs", "rollout_len", "checkpoint_every"):
         v = getattr(args, name, None)
         if v is not None and v < 1:
             raise ScenarioError(f"--{name.replace('_', '-')}", f"must be >= 1, got {v}")
@@ -176,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _check_args(args)
         return args.func(args)
-    except ScenarioError as exc:
+    except (ScenarioError, UsageError) as exc:
         err_console.print(f"error: {exc}", highlight=False, soft_wrap=True)
         return 2
 

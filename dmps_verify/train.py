@@ -74,6 +74,10 @@ class TrainArgs:
     dmps_lr: float = 1e-3
     safety_coef: float = 0.5
     """Weight of the actor's predicted-cost term (DMPS variants)."""
+    safety_samples: int = 1024
+    """Samples of each minibatch the predicted-cost term is evaluated on."""
+    dmps_columns: int = 384
+    """Agent sequences per iteration the latent model and critic are trained on."""
     fixed_push: float = 0.5
     """dmps-no-grad: normalised braking added when C exceeds ``push_threshold``."""
     push_threshold: float = 0.3
@@ -90,6 +94,11 @@ class TrainArgs:
         for name in ("steps", "num_envs", "rollout_len", "epochs", "minibatches", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainArgs.{name} must be >= 1")
+        spec = variant_spec(self.variant)
+        if spec.uses_dmps_model and self.rollout_len < spec.horizon + 2:
+            raise ValueError(
+                f"TrainArgs.rollout_len must be >= {spec.horizon + 2} for {self.variant} (horizon {spec.horizon} + 2)"
+            )
 
 
 class Agents(nn.Module):
@@ -109,7 +118,10 @@ class Agents(nn.Module):
         self.critic_r = Critic(obs_dim, g, args.hidden)
         self.vnorm_v, self.vnorm_r = ValueNorm(), ValueNorm()
         self.dmps_cfg = DMPSConfig(
-            obs_dim=obs_dim, latent_dim=args.dmps_latent, hidden_dim=args.dmps_hidden, horizon=horizon,
+            obs_dim=obs_dim,
+            latent_dim=args.dmps_latent,
+            hidden_dim=args.dmps_hidden,
+            horizon=horizon,
             alpha=args.dmps_alpha,
         )
         self.dmps = DMPSModel(self.dmps_cfg)
@@ -239,6 +251,7 @@ class Trainer:
             for lst, v in zip(
                 (r.obs, r.glob, r.act, r.exec_norm, r.logp, r.value, r.reward, r.acted, r.valid_next, r.cost),
                 (obs, glob, act, exec_norm, logp, value, res.reward, acted, valid_next, res.info.safety_cost),
+                strict=True,
             ):
                 lst.append(v)
             if masks is not None:
@@ -294,7 +307,10 @@ class Trainer:
         act, logp_old = torch.stack(r.act), torch.stack(r.logp)
         values_old = torch.stack(r.value)
         stats = {}
-        groups = [("v", slice(0, nv), a.actor_v, a.critic_v, a.vnorm_v), ("r", slice(nv, None), a.actor_r, a.critic_r, a.vnorm_r)]
+        groups = [
+            ("v", slice(0, nv), a.actor_v, a.critic_v, a.vnorm_v),
+            ("r", slice(nv, None), a.actor_r, a.critic_r, a.vnorm_r),
+        ]
         batches = []
         for tag, sl, actor, critic, vnorm in groups:
             m = acted[:, :, sl]
@@ -302,22 +318,27 @@ class Trainer:
                 continue
             vnorm.update(returns[:, :, sl][m])
             g = {
-                "obs": obs[:, :, sl][m], "glob": glob[:, :, sl][m], "adv": adv[:, :, sl][m],
-                "ret": vnorm.normalize(returns[:, :, sl][m]), "logp": logp_old[:, :, sl][m],
+                "obs": obs[:, :, sl][m],
+                "glob": glob[:, :, sl][m],
+                "adv": adv[:, :, sl][m],
+                "ret": vnorm.normalize(returns[:, :, sl][m]),
+                "logp": logp_old[:, :, sl][m],
                 "v_old": values_old[:, :, sl][m],
             }
             g["act"] = act[:, :, sl][m]
             if self.spec.discrete:
                 masks = torch.stack(r.masks_v if tag == "v" else r.masks_r)[m]
                 g["valid"] = masks | ~masks.any(-1, keepdim=True)
-            g["adv"] = (g["adv"] - g["adv"].mean()) / (g["adv"].std() + 1e-8)
+            g["adv"] = (g["adv"] - g["adv"].mean()) / (g["adv"].std(correction=0) + 1e-8)
             batches.append((tag, actor, critic, g))
         for _ in range(args.epochs):
             perms = {tag: torch.randperm(len(g["adv"]), generator=self.gen) for tag, _, _, g in batches}
             for k in range(args.minibatches):
                 loss = 0.0
                 for tag, actor, critic, g in batches:
-                    idx = perms[tag].chunk(args.minibatches)[k]
+                    idx = torch.tensor_split(perms[tag], args.minibatches)[k]
+                    if len(idx) == 0:
+                        continue
                     o, gl = g["obs"][idx], g["glob"][idx]
                     if self.spec.discrete:
                         dist = actor.dist(o, g["valid"][idx])
@@ -335,26 +356,33 @@ class Trainer:
                     v_clip = g["v_old"][idx] + (v - g["v_old"][idx]).clamp(-args.clip, args.clip)
                     ret = g["ret"][idx]
                     huber = nn.functional.huber_loss
-                    vl = torch.maximum(huber(v, ret, reduction="none", delta=10.0), huber(v_clip, ret, reduction="none", delta=10.0)).mean()
+                    vl = torch.maximum(
+                        huber(v, ret, reduction="none", delta=10.0), huber(v_clip, ret, reduction="none", delta=10.0)
+                    ).mean()
                     loss = loss + pg + args.vf_coef * vl - args.ent_coef * ent
-                    stats[f"{tag}/policy_loss"] = float(pg)
-                    stats[f"{tag}/value_loss"] = float(vl)
-                    stats[f"{tag}/entropy"] = float(ent)
+                    stats[f"{tag}/policy_loss"] = float(pg.detach())
+                    stats[f"{tag}/value_loss"] = float(vl.detach())
+                    stats[f"{tag}/entropy"] = float(ent.detach())
                     stats[f"{tag}/clip_frac"] = float(((ratio - 1).abs() > args.clip).float().mean())
                     if self.spec.uses_dmps_model and not self.spec.discrete and self.iteration > 0:
-                        mean = actor.mean(o)
+                        sub = slice(0, args.safety_samples)
+                        mean = actor.mean(o[sub])
                         if tag == "r":
                             mean = torch.cat((mean, torch.zeros_like(mean)), -1)
                         for p in a.dmps.parameters():
                             p.requires_grad_(False)
-                        c = a.dmps.trajectory_cost(o, mean.clamp(-1, 1)).mean()
+                        c = a.dmps.trajectory_cost(o[sub], mean.clamp(-1, 1)).mean()
                         for p in a.dmps.parameters():
                             p.requires_grad_(True)
                         loss = loss + args.safety_coef * c
-                        stats[f"{tag}/predicted_cost"] = float(c)
+                        stats[f"{tag}/predicted_cost"] = float(c.detach())
+                if not isinstance(loss, torch.Tensor):
+                    continue
                 self.opt.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_([p for grp in self.opt.param_groups for p in grp["params"]], args.max_grad_norm)
+                nn.utils.clip_grad_norm_(
+                    [p for grp in self.opt.param_groups for p in grp["params"]], args.max_grad_norm
+                )
                 self.opt.step()
         if self.spec.uses_dmps_model:
             stats.update(self.update_dmps(r))
@@ -370,18 +398,21 @@ class Trainer:
         target = torch.cat((torch.zeros(1, b, n), cost), 0)  # obs 0 has no measured cost: masked below
         valid = valid.clone()
         valid[0] = False
+        obs, acts = obs.reshape(t1, b * n, o), acts.reshape(t1 - 1, b * n, 2)
+        target, valid = target.reshape(t1, b * n), valid.reshape(t1, b * n)
+        # A random subset of the agent columns that were active at all keeps this cheap.
+        cols = torch.nonzero(valid.any(0))[:, 0]
+        cols = cols[torch.randperm(len(cols), generator=self.gen)[: self.args.dmps_columns]]
+        obs, acts, target, valid = obs[:, cols], acts[:, cols], target[:, cols], valid[:, cols]
         out = {}
         for _ in range(2):
-            losses = dmps_losses(
-                self.agents.dmps, obs.reshape(t1, b * n, o), acts.reshape(t1 - 1, b * n, 2),
-                target.reshape(t1, b * n), valid.reshape(t1, b * n),
-            )
+            losses = dmps_losses(self.agents.dmps, obs, acts, target, valid)
             self.dmps_opt.zero_grad()
             losses["total"].backward()
             nn.utils.clip_grad_norm_(self.agents.dmps.parameters(), 1.0)
             self.dmps_opt.step()
-        out["dmps/consistency"] = float(losses["consistency"])
-        out["dmps/critic"] = float(losses["critic"])
+        out["dmps/consistency"] = float(losses["consistency"].detach())
+        out["dmps/critic"] = float(losses["critic"].detach())
         if r.corrected:
             acted = torch.stack(r.acted)
             out["dmps/corrected_share"] = float(torch.stack(r.corrected)[acted].float().mean())
