@@ -106,9 +106,22 @@ class DMPSModel(nn.Module):
 
 
 def cost_and_grad(
-    model: DMPSModel, obs: torch.Tensor, action: torch.Tensor, mask: torch.Tensor | None = None
+    model: DMPSModel,
+    obs: torch.Tensor,
+    action: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    method: str = "forward",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """C, dC/da (masked) and the per-step costs at ``action`` (normalised units)."""
+    """C, dC/da (masked) and the per-step costs at ``action`` (normalised units).
+
+    ``method="autograd"`` backpropagates through the unroll (the reference); ``"forward"``
+    carries the tangents dz_k/da alongside z_k (forward-mode, A = 2 columns), which needs no
+    graph and far fewer small ops. Both give the same gradient (tests/test_dmps.py).
+    """
+    if method == "forward":
+        return _cost_and_grad_forward(model, obs, action, mask)
+    if method != "autograd":
+        raise ValueError(f"unknown method {method!r}")
     with torch.enable_grad():
         a = action.detach().requires_grad_(True)
         steps = model.step_costs(obs.detach(), a)
@@ -119,12 +132,55 @@ def cost_and_grad(
     return cost.detach(), grad, steps.detach()
 
 
+@torch.no_grad()
+def _cost_and_grad_forward(model, obs, action, mask):
+    """Forward-mode dC/da. With u = W_i [z, a] + b_i and h = tanh(u):
+
+        z_{k+1} = z_k + W_o h + b_o
+        J_{k+1} = J_k + W_o diag(1 - h^2) (W_iz J_k + W_ia),   J_0 = 0      (J = dz/da, Z x A)
+        dc/da(z) = g(z)^T J with g the critic's input gradient,
+          c(z) = softplus(w_2^T tanh(W_1 z + b_1) + b_2),  g = sigmoid(.) W_1^T (w_2 * (1 - t^2))
+
+    and dC/da = dc/da at the maximising step (the max's subgradient used by autograd too).
+    """
+    z = model.encoder(obs)
+    w_in, b_in = model.dyn_in.weight, model.dyn_in.bias
+    zdim = z.shape[-1]
+    w_iz, w_ia = w_in[:, :zdim], w_in[:, zdim:]  # (Hd, Z), (Hd, A)
+    w_o, b_o = model.dyn_out.weight, model.dyn_out.bias  # (Z, Hd)
+    lin1, lin2 = model.critic[0], model.critic[2]
+    a_part = action @ w_ia.T + b_in  # (..., Hd) constant over the horizon
+    jac = torch.zeros(*z.shape, action.shape[-1], dtype=z.dtype, device=z.device)  # (..., Z, A)
+    best_cost = torch.full(z.shape[:-1], -torch.inf, dtype=z.dtype, device=z.device)
+    best_grad = torch.zeros_like(action)
+    costs = []
+    for _ in range(model.cfg.horizon):
+        h = torch.tanh(z @ w_iz.T + a_part)  # (..., Hd)
+        z = z + h @ w_o.T + b_o
+        # dh/da = diag(1 - h^2) (W_iz J + W_ia)
+        dh = (1.0 - h * h)[..., None] * (torch.matmul(w_iz, jac) + w_ia)  # (..., Hd, A)
+        jac = jac + torch.matmul(w_o, dh)
+        t = torch.tanh(lin1(z))
+        pre = lin2(t)[..., 0]
+        c = torch.nn.functional.softplus(pre)
+        g = torch.sigmoid(pre)[..., None] * ((lin2.weight[0] * (1.0 - t * t)) @ lin1.weight)  # (..., Z)
+        grad = (g[..., None] * jac).sum(-2)  # (..., A)
+        better = c > best_cost
+        best_cost = torch.where(better, c, best_cost)
+        best_grad = torch.where(better[..., None], grad, best_grad)
+        costs.append(c)
+    if mask is not None:
+        best_grad = best_grad * mask
+    return best_cost, best_grad, torch.stack(costs, -1)
+
+
 def correct(
     model: DMPSModel,
     obs: torch.Tensor,
     action: torch.Tensor,
     mask: torch.Tensor | None = None,
     alpha: float | None = None,
+    method: str = "forward",
 ) -> CorrectionResult:
     """The one-step projected gradient correction a' = clip(a - alpha * dC/da, -1, 1).
 
@@ -134,7 +190,7 @@ def correct(
         alpha: step size; default the model's.
     """
     alpha = model.cfg.alpha if alpha is None else alpha
-    cost, grad, steps = cost_and_grad(model, obs, action, mask)
+    cost, grad, steps = cost_and_grad(model, obs, action, mask, method)
     corrected = (action - alpha * grad).clamp(-1.0, 1.0)
     if mask is not None:
         corrected = torch.where(mask > 0, corrected, action)

@@ -117,3 +117,70 @@ def bench_sim(
             "vmas": "navigation, n_agents=25, n_lidar_rays=32 (1 when off), world_spawning_x=y=6",
         },
     }
+
+
+def _dense_observations(b: int, steps: int = 100) -> tuple[torch.Tensor, torch.Tensor]:
+    """Real observations of b dense scenes at t = 10 s under the scripted controller, and the
+    per-slot component mask."""
+    from controllers.scripted import scripted_action
+
+    env = IntersectionEnv(SimConfig())
+    obs = env.reset([generate("dense", 1000 + s) for s in range(b)])
+    for _ in range(steps):
+        obs = env.step(scripted_action(env.batch, env.state, env.cfg)).obs
+    return obs, (env.stepper.high > env.stepper.low).float()
+
+
+def _percentiles(samples_s: list[float]) -> dict:
+    t = torch.tensor(samples_s) * 1e3
+    return {
+        "p50_ms": float(t.quantile(0.5)),
+        "p90_ms": float(t.quantile(0.9)),
+        "p99_ms": float(t.quantile(0.99)),
+        "n": len(samples_s),
+    }
+
+
+def bench_dmps(shipped_latent: int = 64, shipped_hidden: int = 64, repeats: int = 300, batch: int = 256) -> dict:
+    """Latency of one DMPS correction for a dense scene (25 agents), and batched throughput.
+
+    Sizes: the paper's preset (latent 256, hidden 256) and the shipped size. Both gradient
+    methods are timed: ``forward`` (the default, forward-mode tangents) and ``autograd``.
+    """
+    from controllers.dmps import PAPER_PRESET, DMPSConfig, DMPSModel, correct
+
+    torch.set_num_threads(min(torch.get_num_threads(), 2) or 1)
+    obs1, mask = _dense_observations(1)
+    obs_b, _ = _dense_observations(batch)
+    out: dict = {}
+    sizes = {
+        "latent_256": (PAPER_PRESET["latent_dim"], PAPER_PRESET["hidden_dim"]),
+        "shipped": (shipped_latent, shipped_hidden),
+    }
+    for key, (latent, hidden) in sizes.items():
+        torch.manual_seed(0)
+        model = DMPSModel(DMPSConfig(obs_dim=obs1.shape[-1], latent_dim=latent, hidden_dim=hidden))
+        a1 = torch.zeros(obs1.shape[:-1] + (2,))
+        ab = torch.zeros(obs_b.shape[:-1] + (2,))
+        for method in ("forward", "autograd"):
+            for _ in range(20):
+                correct(model, obs1, a1, mask, method=method)
+            lat = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                correct(model, obs1, a1, mask, method=method)
+                lat.append(time.perf_counter() - t0)
+            thr = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                correct(model, obs_b, ab, mask, method=method)
+                thr.append(obs_b.shape[0] * obs_b.shape[1] / (time.perf_counter() - t0))
+            rec = _percentiles(lat)
+            rec["batched_agent_steps_per_s"] = statistics.median(thr)
+            rec.update({"latent_dim": latent, "hidden_dim": hidden, "agents": obs1.shape[1], "batch_scenes": batch})
+            if method == "forward":
+                out[key] = rec
+            else:
+                out[f"{key}_autograd"] = rec
+    out["settings"] = {"threads": torch.get_num_threads(), "torch": torch.__version__, "horizon": 10}
+    return out

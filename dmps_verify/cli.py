@@ -101,8 +101,8 @@ def cmd_layout(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    if args.target != "sim":
-        raise SystemExit(f"unknown bench target {args.target!r}")
+    if args.target == "dmps":
+        return _bench_dmps(args)
     from dmps_verify.bench import bench_sim
 
     sizes = tuple(int(x) for x in args.batch_sizes.split(","))
@@ -179,6 +179,58 @@ def cmd_train(args) -> int:
     return 0
 
 
+def _bench_dmps(args) -> int:
+    from dmps_verify.bench import bench_dmps
+
+    res = bench_dmps(shipped_latent=args.shipped_latent, shipped_hidden=args.shipped_latent)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    table = Table(title="bench dmps: one correction for a dense scene (25 agents), H = 10")
+    for col in ("size", "gradient", "p50 ms", "p90 ms", "p99 ms", "batched agent-steps/s (B = 256)"):
+        table.add_column(col)
+    for key, rec in res.items():
+        if key == "settings":
+            continue
+        size = f"latent {rec['latent_dim']}, hidden {rec['hidden_dim']}"
+        method = "autograd" if key.endswith("_autograd") else "forward-mode"
+        table.add_row(
+            size,
+            method,
+            f"{rec['p50_ms']:.2f}",
+            f"{rec['p90_ms']:.2f}",
+            f"{rec['p99_ms']:.2f}",
+            f"{rec['batched_agent_steps_per_s']:,.0f}",
+        )
+    console.print(table)
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from controllers.variants import VARIANTS
+    from dmps_verify.evaluate import evaluate, write_plots, write_tables
+    from dmps_verify.policies import MODELS_DIR
+
+    variants = [v.strip() for v in args.variants.split(",")] if args.variants else list(VARIANTS)
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise UsageError(f"--variants: unknown {unknown[0]!r} (known: {', '.join(VARIANTS)})")
+    root = Path(args.models) if args.models else MODELS_DIR
+    try:
+        results = evaluate(
+            variants, args.episodes, args.scenario, root, progress=lambda m: err_console.print(f"[dim]{m}[/dim]")
+        )
+    except FileNotFoundError as exc:
+        raise UsageError(str(exc)) from None
+    out = Path(args.out)
+    written = write_tables(results, out) + write_plots(results, out)
+    for path in written:
+        if path.suffix == ".md":
+            console.print(path.read_text())
+    console.print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dmps-verify", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -208,6 +260,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="continue from OUT/latest if present")
     s.set_defaults(func=cmd_train)
 
+    s = sub.add_parser("evaluate", help="evaluate the shipped models: Tables I and II and the plots")
+    s.add_argument("--scenario", default="dense", choices=tuple(DENSITIES))
+    s.add_argument("--episodes", type=int, default=200, help="evaluation episodes per training seed")
+    s.add_argument("--variants", default="", help="comma-separated; default all")
+    s.add_argument("--models", default="", help="folder of <variant>/seed<k>/ checkpoints; default the shipped ones")
+    s.add_argument("--out", default="docs/results")
+    s.set_defaults(func=cmd_evaluate)
+
     s = sub.add_parser("scenario", help="write a generated scenario file to start from")
     s.add_argument("--density", default="dense", choices=tuple(DENSITIES))
     s.add_argument("--seed", type=int, default=0)
@@ -218,8 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="docs/layout.png")
     s.set_defaults(func=cmd_layout)
 
-    s = sub.add_parser("bench", help="benchmarks (sim)")
-    s.add_argument("target", choices=("sim",))
+    s = sub.add_parser("bench", help="benchmarks (sim, dmps)")
+    s.add_argument("target", choices=("sim", "dmps"))
+    s.add_argument("--shipped-latent", type=int, default=64, help="bench dmps: the shipped latent (and hidden) size")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--batch-sizes", default="1,64,256")
     s.add_argument("--steps", type=int, default=20)

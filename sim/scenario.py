@@ -228,41 +228,60 @@ def spawn_pose(spec: AgentSpec, world: IntersectionMap) -> tuple[tuple[float, fl
     return cor.end_xy_m, cor.heading_rad + math.pi, cor.length_m
 
 
-def _check_spawn_overlaps(scen: Scenario, world: IntersectionMap, vehicle: VehicleParams, robot: RobotParams) -> None:
-    """An agent may not enter where an earlier one still is.
+def _spawn_conflict(
+    agents: tuple[AgentSpec, ...],
+    world: IntersectionMap,
+    vehicle: VehicleParams,
+    robot: RobotParams,
+    only: int | None = None,
+) -> tuple[int, int] | None:
+    """The first (earlier i, later j) pair where j would spawn inside i, or None.
 
     The earlier agent is taken to keep its initial speed along its route (the scenario's own
-    kinematics, before any control), and is checked at the later agent's spawn time.
+    kinematics, before any control), and is checked at the later agent's spawn time. With
+    ``only`` set, just the pairs involving that agent are checked. All pairs are tested in one
+    vectorised call.
     """
-    poses = [spawn_pose(a, world) for a in scen.agents]
-    half = {
-        "vehicle": (vehicle.length_m / 2, vehicle.width_m / 2),
-        "robot": (robot.length_m / 2, robot.width_m / 2),
-    }
-    order = sorted(range(len(scen.agents)), key=lambda k: (scen.agents[k].spawn_t_s, k))
-    for pos_j, j in enumerate(order):
-        aj = scen.agents[j]
-        for i in order[:pos_j]:
-            ai = scen.agents[i]
-            (x, y), hd, length = poses[i]
-            travelled = ai.speed_mps * (aj.spawn_t_s - ai.spawn_t_s)
-            if travelled >= length:
-                continue
-            xi = (x + travelled * math.cos(hd), y + travelled * math.sin(hd))
-            (xj, hj, _) = poses[j]
-            hit = boxes_overlap(
-                torch.tensor(xi, dtype=torch.float64),
-                torch.tensor(hd, dtype=torch.float64),
-                torch.tensor(half[ai.kind], dtype=torch.float64),
-                torch.tensor(xj, dtype=torch.float64),
-                torch.tensor(hj, dtype=torch.float64),
-                torch.tensor(half[aj.kind], dtype=torch.float64),
-            )
-            if bool(hit):
-                raise ScenarioError(
-                    f"agents[{j}].spawn_t_s",
-                    f"spawns inside agents[{i}] (still at its entry at t = {aj.spawn_t_s:g} s)",
-                )
+    n = len(agents)
+    if n < 2:
+        return None
+    poses = [spawn_pose(a, world) for a in agents]
+    half = {"vehicle": (vehicle.length_m / 2, vehicle.width_m / 2), "robot": (robot.length_m / 2, robot.width_m / 2)}
+    key = [(a.spawn_t_s, k) for k, a in enumerate(agents)]
+    pairs = [
+        (i, j) for i in range(n) for j in range(n) if i != j and key[i] < key[j] and (only is None or only in (i, j))
+    ]
+    if not pairs:
+        return None
+    d = torch.float64
+    ii = torch.tensor([p[0] for p in pairs])
+    jj = torch.tensor([p[1] for p in pairs])
+    xy = torch.tensor([p[0] for p in poses], dtype=d)
+    hd = torch.tensor([p[1] for p in poses], dtype=d)
+    length = torch.tensor([p[2] for p in poses], dtype=d)
+    speed = torch.tensor([a.speed_mps for a in agents], dtype=d)
+    t0 = torch.tensor([a.spawn_t_s for a in agents], dtype=d)
+    ext = torch.tensor([half[a.kind] for a in agents], dtype=d)
+    travelled = speed[ii] * (t0[jj] - t0[ii])
+    unit = torch.stack((torch.cos(hd[ii]), torch.sin(hd[ii])), -1)
+    pos_i = xy[ii] + travelled[:, None] * unit
+    hit = boxes_overlap(pos_i, hd[ii], ext[ii], xy[jj], hd[jj], ext[jj]) & (travelled < length[ii])
+    if not bool(hit.any()):
+        return None
+    # Report the earliest-spawning offender, as a sequential check would.
+    order = sorted(int(k) for k in torch.nonzero(hit)[:, 0])
+    first = min(order, key=lambda k: (key[pairs[k][1]], key[pairs[k][0]]))
+    return pairs[first]
+
+
+def _check_spawn_overlaps(scen: Scenario, world, vehicle, robot) -> None:
+    hit = _spawn_conflict(scen.agents, world, vehicle, robot)
+    if hit is not None:
+        i, j = hit
+        raise ScenarioError(
+            f"agents[{j}].spawn_t_s",
+            f"spawns inside agents[{i}] (still at its entry at t = {scen.agents[j].spawn_t_s:g} s)",
+        )
 
 
 def generate(density: str, seed: int, world: IntersectionMap | None = None) -> Scenario:
@@ -301,12 +320,11 @@ def generate(density: str, seed: int, world: IntersectionMap | None = None) -> S
                     int(cor_dir[cor]),
                     round(float(rng.uniform(0.5, 1.0) * rp.speed_max_mps), 3),
                 )
-            try:
-                Scenario(tuple(agents) + (spec,), density, seed).validate(world, vp, rp)
-            except ScenarioError:
+            candidate = tuple(agents) + (spec,)
+            if _spawn_conflict(candidate, world, vp, rp, only=len(candidate) - 1) is not None:
                 continue
             agents.append(spec)
             break
         else:  # pragma: no cover - the densities leave ample room
             raise RuntimeError(f"could not place a {kind} without overlap (seed {seed})")
-    return Scenario(tuple(agents), density=density, seed=seed)
+    return Scenario(tuple(agents), density=density, seed=seed).validate(world, vp, rp)

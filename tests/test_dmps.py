@@ -20,7 +20,7 @@ def test_gradient_matches_finite_differences_float64():
     a = (torch.rand(5, 2, dtype=D) * 2 - 1).requires_grad_(True)
     # dC/da through the H-step unroll against central finite differences.
     assert torch.autograd.gradcheck(lambda x: model.trajectory_cost(obs, x), (a,), eps=1e-6, atol=1e-7)
-    _, grad, steps = cost_and_grad(model, obs, a.detach())
+    _, grad, steps = cost_and_grad(model, obs, a.detach())  # the default, forward-mode path
     assert steps.shape == (5, 10)
     eps = 1e-6
     for i in range(2):
@@ -28,6 +28,18 @@ def test_gradient_matches_finite_differences_float64():
         e[:, i] = eps
         fd = (model.trajectory_cost(obs, a.detach() + e) - model.trajectory_cost(obs, a.detach() - e)) / (2 * eps)
         assert torch.allclose(grad[:, i], fd, atol=1e-7)
+
+
+def test_forward_mode_equals_autograd():
+    model = _model()
+    obs, a = torch.randn(9, 12, dtype=D), torch.rand(9, 2, dtype=D) * 2 - 1
+    c1, g1, s1 = cost_and_grad(model, obs, a, method="autograd")
+    c2, g2, s2 = cost_and_grad(model, obs, a, method="forward")
+    assert torch.allclose(c1, c2, atol=1e-12) and torch.allclose(s1, s2, atol=1e-12)
+    assert torch.allclose(g1, g2, atol=1e-10)
+    # Batched over (B, N) leading dimensions too.
+    obs3, a3 = obs.reshape(3, 3, 12), a.reshape(3, 3, 2)
+    assert torch.allclose(cost_and_grad(model, obs3, a3)[1], g2.reshape(3, 3, 2), atol=1e-10)
 
 
 def test_alpha_zero_is_identity():

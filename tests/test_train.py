@@ -55,3 +55,31 @@ def test_truncated_or_tampered_checkpoint_is_refused(tmp_path):
 
 def test_bad_variant_exits_2(tmp_path):
     assert main(["train", "--variant", "bogus", "--out", str(tmp_path)]) == 2
+
+
+def test_evaluate_writes_tables_and_plots(tmp_path):
+    models = tmp_path / "models"
+    for variant, seeds in (("dmps", (0, 1)), ("dmps-no-grad", (0,))):
+        for seed in seeds:
+            out = models / variant / f"seed{seed}"
+            assert main(["train", "--variant", variant, "--seed", str(seed), "--out", str(out), *TINY]) == 0
+    res = tmp_path / "results"
+    args = ["--episodes", "1", "--scenario", "light", "--variants", "dmps,dmps-no-grad", "--models", str(models)]
+    assert main(["evaluate", *args, "--out", str(res)]) == 0
+    t1 = json.loads((res / "table1.json").read_text())
+    assert set(t1) == {"dmps", "dmps-no-grad"}
+    for key in ("collision_rate", "vr_collision_rate", "success_rate", "avg_delay_s", "energy_kwh_per_100km"):
+        entry = t1["dmps"][key]
+        assert set(entry) == {"mean", "std", "per_seed"} and len(entry["per_seed"]) == 2
+    assert t1["dmps"]["paper"]["collision_rate"] == 4.8
+    t2 = json.loads((res / "table2.json").read_text())
+    assert set(t2) == {"dmps", "dmps-no-grad"}
+    for fig in (
+        "fig3_training.png",
+        "fig4_collisions.png",
+        "fig5_success_delay.png",
+        "fig6_ablation.png",
+        "energy_jerk.png",
+    ):
+        assert (res / fig).stat().st_size > 5_000
+    assert main(["evaluate", "--variants", "am", "--models", str(models), "--out", str(res)]) == 2

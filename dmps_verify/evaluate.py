@@ -1,0 +1,217 @@
+"""Evaluation of the shipped models: Tables I and II beside the paper's figures, and the plots.
+
+``table1`` holds every evaluated variant (the ablations' paper figures come from Table II);
+``table2`` holds the ablations and full DMPS.
+
+Every variant is evaluated on the same scenarios (dense traffic, seeds from ``EVAL_SEED0``), one
+run per shipped training seed; a method-level figure is the mean and std over training seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from collections.abc import Callable
+from pathlib import Path
+
+from dmps_verify.policies import MODELS_DIR, load_policy, shipped_seeds
+from dmps_verify.simulate import run_episodes, scenarios_for
+
+EVAL_SEED0 = 10_000_000
+"""Evaluation scenarios are drawn from seeds the trainer never uses (it uses seed * 1e6 + k)."""
+
+PAPER_TABLE1 = {
+    "vanilla": {"collision_rate": 18.5, "vr_collision_rate": 12.1, "success_rate": 25.4, "avg_delay_s": 12.5},
+    "rs": {"collision_rate": 11.2, "vr_collision_rate": 6.8, "success_rate": 52.3, "avg_delay_s": 14.8},
+    "am": {"collision_rate": 7.1, "vr_collision_rate": 3.5, "success_rate": 61.5, "avg_delay_s": 18.2},
+    "dmps": {"collision_rate": 4.8, "vr_collision_rate": 2.9, "success_rate": 81.6, "avg_delay_s": 14.2},
+}
+PAPER_TABLE2 = {
+    "dmps-no-pred": {"collision_rate": 9.2, "success_rate": 51.6},
+    "dmps-no-grad": {"collision_rate": 6.1, "success_rate": 68.4},
+    "dmps": {"collision_rate": 4.8, "success_rate": 81.6},
+}
+METRIC_KEYS = (
+    "collision_rate",
+    "vr_collision_rate",
+    "success_rate",
+    "avg_delay_s",
+    "energy_kwh_per_100km",
+    "jerk_rms_mps3",
+)
+LABELS = {
+    "collision_rate": "collisions %",
+    "vr_collision_rate": "vehicle-robot %",
+    "success_rate": "success %",
+    "avg_delay_s": "delay s",
+    "energy_kwh_per_100km": "energy kWh/100km",
+    "jerk_rms_mps3": "jerk RMS m/s^3",
+}
+
+
+def _aggregate(per_seed: list[dict]) -> dict:
+    out = {}
+    for key in METRIC_KEYS:
+        vals = [m[key]["value"] for m in per_seed]
+        finite = [v for v in vals if math.isfinite(v)]
+        out[key] = {
+            "mean": statistics.fmean(finite) if finite else math.nan,
+            "std": statistics.stdev(finite) if len(finite) > 1 else 0.0,
+            "per_seed": vals,
+        }
+    return out
+
+
+def evaluate(
+    variants: list[str],
+    episodes: int,
+    density: str = "dense",
+    models_root: Path = MODELS_DIR,
+    batch_size: int = 64,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Runs every shipped seed of each variant; returns ``{variant: {metric: {...}, "seeds": [...]}}``."""
+    scenarios = scenarios_for(density, episodes, EVAL_SEED0)
+    results = {}
+    for variant in variants:
+        seeds = shipped_seeds(variant, models_root)
+        if not seeds:
+            raise FileNotFoundError(f"no shipped checkpoints for {variant!r} under {models_root / variant}")
+        per_seed, history = [], []
+        for folder in seeds:
+            if progress:
+                progress(f"{variant} {folder.name}")
+            policy = load_policy(folder)
+            per_seed.append(run_episodes(scenarios, policy, policy.cfg, batch_size=batch_size).metrics)
+            info = json.loads((folder / "final.json").read_text())["info"]
+            history.append(info["history"])
+        results[variant] = {
+            **_aggregate(per_seed),
+            "seeds": [f.name for f in seeds],
+            "episodes": episodes,
+            "raw": per_seed,
+            "history": history,
+        }
+    return results
+
+
+def _fmt(entry: dict, pct: bool) -> str:
+    if not math.isfinite(entry["mean"]):
+        return "n/a"
+    return f"{entry['mean']:.1f} +- {entry['std']:.1f}" if pct else f"{entry['mean']:.2f} +- {entry['std']:.2f}"
+
+
+def write_tables(results: dict, out: Path) -> list[Path]:
+    """``table1.md/json`` (methods) and ``table2.md/json`` (ablations), paper figures beside ours."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    paper_all = {**PAPER_TABLE2, **PAPER_TABLE1}
+    for name, paper, keys in (
+        (
+            "table1",
+            {v: paper_all.get(v, {}) for v in results},
+            (
+                "collision_rate",
+                "vr_collision_rate",
+                "success_rate",
+                "avg_delay_s",
+                "energy_kwh_per_100km",
+                "jerk_rms_mps3",
+            ),
+        ),
+        ("table2", PAPER_TABLE2, ("collision_rate", "success_rate")),
+    ):
+        rows = {v: r for v, r in results.items() if v in paper}
+        if not rows:
+            continue
+        doc = {v: {k: {kk: r[k][kk] for kk in ("mean", "std", "per_seed")} for k in keys} for v, r in rows.items()}
+        for v in doc:
+            doc[v]["paper"] = paper[v]
+            doc[v]["seeds"] = rows[v]["seeds"]
+            doc[v]["episodes_per_seed"] = rows[v]["episodes"]
+        (out / f"{name}.json").write_text(json.dumps(doc, indent=2) + "\n")
+        head = "| method | " + " | ".join(f"{LABELS[k]} (ours) | {LABELS[k]} (paper)" for k in keys) + " |"
+        lines = [head, "|" + "---|" * (1 + 2 * len(keys))]
+        for v, r in rows.items():
+            cells = []
+            for k in keys:
+                cells.append(_fmt(r[k], k != "avg_delay_s" and k != "jerk_rms_mps3"))
+                p = paper[v].get(k)
+                cells.append("-" if p is None else f"{p:g}")
+            lines.append(f"| {v} | " + " | ".join(cells) + " |")
+        n_seeds = {len(r["seeds"]) for r in rows.values()}
+        n_eps = {r["episodes"] for r in rows.values()}
+        lines += ["", f"Mean +- std over {sorted(n_seeds)} training seeds, {sorted(n_eps)} dense episodes per seed."]
+        (out / f"{name}.md").write_text("\n".join(lines) + "\n")
+        written += [out / f"{name}.md", out / f"{name}.json"]
+    return written
+
+
+def write_plots(results: dict, out: Path) -> list[Path]:
+    """Training curves (cf. Fig. 3), bars of collisions (Fig. 4), success and delay (Fig. 5),
+    the ablation (Fig. 6), and energy and jerk per variant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for v, r in results.items():
+        curves = []
+        for hist in r["history"]:
+            x = np.array([h["agent_steps"] for h in hist], dtype=float)
+            y = np.array([h["step_reward"] for h in hist], dtype=float)
+            curves.append((x, y))
+        n = min(len(c[0]) for c in curves)
+        ys = np.stack([c[1][:n] for c in curves])
+        k = max(1, n // 30)
+        smooth = np.stack([np.convolve(y, np.ones(k) / k, mode="valid") for y in ys])
+        xs = curves[0][0][: smooth.shape[1]]
+        m, s = smooth.mean(0), smooth.std(0)
+        ax.plot(xs, m, label=v)
+        ax.fill_between(xs, m - s, m + s, alpha=0.2)
+    ax.set_xlabel("agent-steps")
+    ax.set_ylabel("mean reward per agent-step (training)")
+    ax.set_title("Training curves (mean +- std over seeds)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "fig3_training.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    def bars(keys, variants, fname, title):
+        variants = [v for v in variants if v in results]
+        if not variants:
+            return
+        fig, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.6))
+        axes = np.atleast_1d(axes)
+        for ax, key in zip(axes, keys, strict=True):
+            means = [results[v][key]["mean"] for v in variants]
+            stds = [results[v][key]["std"] for v in variants]
+            ax.bar(variants, means, yerr=stds, capsize=3, color="tab:blue", alpha=0.8, label="ours")
+            paper = {**PAPER_TABLE1, **PAPER_TABLE2}
+            pv = [paper.get(v, {}).get(key) for v in variants]
+            if any(p is not None for p in pv):
+                xs = [v for v, p in zip(variants, pv, strict=True) if p is not None]
+                ax.scatter(
+                    xs, [p for p in pv if p is not None], color="tab:red", marker="_", s=400, zorder=5, label="paper"
+                )
+            ax.set_title(LABELS[key])
+            ax.tick_params(axis="x", rotation=30)
+        axes[0].legend(fontsize=8)
+        fig.suptitle(title)
+        fig.tight_layout()
+        paths.append(out / fname)
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+
+    methods = ["vanilla", "rs", "am", "dmps"]
+    bars(("collision_rate", "vr_collision_rate"), methods, "fig4_collisions.png", "Collisions, dense traffic")
+    bars(("success_rate", "avg_delay_s"), methods, "fig5_success_delay.png", "Success and delay, dense traffic")
+    bars(("collision_rate", "success_rate"), ["dmps-no-pred", "dmps-no-grad", "dmps"], "fig6_ablation.png", "Ablation")
+    bars(("energy_kwh_per_100km", "jerk_rms_mps3"), list(results), "energy_jerk.png", "Energy and jerk per variant")
+    return paths

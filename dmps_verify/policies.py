@@ -1,0 +1,102 @@
+"""Trained MAPPO policies as controllers for the episode runner, loaded from checkpoints.
+
+Evaluation acts deterministically: the Gaussian mean (continuous variants) or the most likely
+allowed action (AM-MAPPO). DMPS variants apply their safety layer to that action, exactly as in
+training: the gradient step (``dmps``, ``dmps-no-pred``) or the fixed push (``dmps-no-grad``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from controllers.action_mask import ROBOT_BRAKE_INDEX, VEHICLE_BRAKE_INDEX, action_mask, robot_actions, vehicle_actions
+from controllers.dmps import CorrectionResult, correct
+from controllers.variants import sim_config_for, variant_spec
+from dmps_verify import checkpoint
+from dmps_verify.train import Agents, TrainArgs
+from sim.config import SimConfig
+from sim.spaces import denormalize_action, slot_action_bounds
+
+MODELS_DIR = Path(__file__).parent / "models"
+"""Shipped checkpoints: ``models/<variant>/seed<k>/final.{safetensors,json}``."""
+
+
+@dataclass
+class LoadedPolicy:
+    """A trained policy; call it as a ``Controller``."""
+
+    variant: str
+    args: TrainArgs
+    agents: Agents
+    cfg: SimConfig
+    n_vehicles: int
+    last_correction: CorrectionResult | None = None
+
+    @torch.no_grad()
+    def nominal(self, obs: torch.Tensor) -> torch.Tensor:
+        """(B, N, 2) the policy's deterministic action in normalised units (continuous variants)."""
+        nv = self.n_vehicles
+        mv = self.agents.actor_v.mean(obs[:, :nv])
+        mr = self.agents.actor_r.mean(obs[:, nv:])
+        return torch.cat((mv, torch.cat((mr, torch.zeros_like(mr)), -1)), 1).clamp(-1.0, 1.0)
+
+    def __call__(self, batch, state, obs: torch.Tensor) -> torch.Tensor:
+        spec = variant_spec(self.variant)
+        low, high = slot_action_bounds(self.cfg, batch.is_vehicle, obs.dtype)
+        nv = self.n_vehicles
+        if spec.discrete:
+            with torch.no_grad():
+                mv, mr = action_mask(batch, state, self.cfg)
+                any_v, any_r = mv.any(-1, keepdim=True), mr.any(-1, keepdim=True)
+                iv = self.agents.actor_v.dist(obs[:, :nv], mv | ~any_v).probs.argmax(-1)
+                ir = self.agents.actor_r.dist(obs[:, nv:], mr | ~any_r).probs.argmax(-1)
+                iv = torch.where(any_v[..., 0], iv, VEHICLE_BRAKE_INDEX)
+                ir = torch.where(any_r[..., 0], ir, ROBOT_BRAKE_INDEX)
+                return torch.cat((vehicle_actions()[iv], robot_actions()[ir]), 1).to(obs.dtype)
+        a = self.nominal(obs)
+        mask = (high > low).to(obs.dtype)
+        if spec.correction == "gradient":
+            res = correct(self.agents.dmps, obs, a, mask)
+            self.last_correction = res
+            a = torch.where(state.active[..., None], res.corrected, a)
+        elif spec.correction == "fixed":
+            with torch.no_grad():
+                cost = self.agents.dmps.trajectory_cost(obs, a)
+            pushed = a.clone()
+            pushed[..., 0] = (pushed[..., 0] - self.args.fixed_push).clamp(-1.0, 1.0)
+            a = torch.where(((cost > self.args.push_threshold) & state.active)[..., None], pushed, a)
+        return denormalize_action(a, low, high)
+
+
+def load_policy(directory: str | Path, name: str = "final") -> LoadedPolicy:
+    """Loads a training checkpoint (raises ``CheckpointError`` on a bad file)."""
+    state, info = checkpoint.load(directory, name)
+    args = TrainArgs(**info["args"])
+    spec = variant_spec(args.variant)
+    agents = Agents(args, info["obs_dim"], info["n_slots"], spec.discrete, spec.horizon)
+    try:
+        agents.load_state_dict(state["agents"])
+    except (RuntimeError, KeyError) as exc:
+        raise checkpoint.CheckpointError(
+            f"{directory}/{name}: weights do not fit the recorded config ({exc})"
+        ) from None
+    agents.eval()
+    cfg = sim_config_for(spec, SimConfig(lidar_beams=args.lidar_beams))
+    return LoadedPolicy(args.variant, args, agents, cfg, info["n_vehicles"])
+
+
+def shipped_seeds(variant: str, root: Path = MODELS_DIR) -> list[Path]:
+    """The shipped checkpoint folders of a variant, by seed."""
+    base = root / variant
+    return sorted(p for p in base.glob("seed*") if (p / "final.json").exists()) if base.exists() else []
+
+
+def default_policy(root: Path = MODELS_DIR) -> LoadedPolicy:
+    """The DMPS-MAPPO checkpoint ``dmps-verify`` uses by default (its first shipped seed)."""
+    seeds = shipped_seeds("dmps", root)
+    if not seeds:
+        raise checkpoint.CheckpointError(f"no shipped DMPS-MAPPO checkpoint under {root / 'dmps'}")
+    return load_policy(seeds[0])
