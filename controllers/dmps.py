@@ -150,21 +150,24 @@ def _cost_and_grad_forward(model, obs, action, mask):
     w_o, b_o = model.dyn_out.weight, model.dyn_out.bias  # (Z, Hd)
     lin1, lin2 = model.critic[0], model.critic[2]
     a_part = action @ w_ia.T + b_in  # (..., Hd) constant over the horizon
-    jac = torch.zeros(*z.shape, action.shape[-1], dtype=z.dtype, device=z.device)  # (..., Z, A)
+    n_act = action.shape[-1]
+    # J is kept transposed, (..., A, Z), so every product below is one plain matrix multiply.
+    jac_t = torch.zeros(*z.shape[:-1], n_act, zdim, dtype=z.dtype, device=z.device)
+    w_ia_t = w_ia.T  # (A, Hd)
     best_cost = torch.full(z.shape[:-1], -torch.inf, dtype=z.dtype, device=z.device)
     best_grad = torch.zeros_like(action)
     costs = []
     for _ in range(model.cfg.horizon):
         h = torch.tanh(z @ w_iz.T + a_part)  # (..., Hd)
         z = z + h @ w_o.T + b_o
-        # dh/da = diag(1 - h^2) (W_iz J + W_ia)
-        dh = (1.0 - h * h)[..., None] * (torch.matmul(w_iz, jac) + w_ia)  # (..., Hd, A)
-        jac = jac + torch.matmul(w_o, dh)
+        # (dh/da)^T = (J^T W_iz^T + W_ia^T) diag(1 - h^2)
+        dh_t = (jac_t @ w_iz.T + w_ia_t) * (1.0 - h * h)[..., None, :]  # (..., A, Hd)
+        jac_t = jac_t + dh_t @ w_o.T  # (..., A, Z)
         t = torch.tanh(lin1(z))
         pre = lin2(t)[..., 0]
         c = torch.nn.functional.softplus(pre)
         g = torch.sigmoid(pre)[..., None] * ((lin2.weight[0] * (1.0 - t * t)) @ lin1.weight)  # (..., Z)
-        grad = (g[..., None] * jac).sum(-2)  # (..., A)
+        grad = (jac_t @ g[..., :, None])[..., 0]  # (..., A)
         better = c > best_cost
         best_cost = torch.where(better, c, best_cost)
         best_grad = torch.where(better[..., None], grad, best_grad)
