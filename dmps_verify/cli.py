@@ -13,6 +13,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
+from dmps_verify.checkpoint import CheckpointError
 from sim.scenario import DENSITIES, ScenarioError
 
 console = Console()
@@ -54,7 +55,12 @@ def cmd_simulate(args) -> int:
 
     cfg = SimConfig(lidar_beams=args.lidar_beams)
     scenarios = scenarios_for(args.scenario, args.episodes, args.seed)
-    controller = make_controller(args.controller, cfg)
+    try:
+        controller = make_controller(args.controller, cfg, args.checkpoint or None)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if hasattr(controller, "cfg"):  # a trained policy brings the config it was trained with
+        cfg = controller.cfg
     record = [0] if args.render else []
     with Progress(console=err_console, transient=True) as bar:
         task = bar.add_task("episodes", total=len(scenarios))
@@ -238,7 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="run episodes and write metrics.json")
     s.add_argument("--scenario", default="dense", help=f"a density ({', '.join(DENSITIES)}) or a scenario JSON file")
     s.add_argument("--episodes", type=int, default=20)
-    s.add_argument("--controller", default="scripted", help="scripted or zero")
+    s.add_argument("--controller", default="scripted", help="scripted, zero, policy, or a variant name (dmps, ...)")
+    s.add_argument("--checkpoint", default="", help="with --controller policy: a training output folder")
     s.add_argument("--seed", type=int, default=0, help="seed of the first generated scenario")
     s.add_argument("--out", default="runs/simulate")
     s.add_argument("--batch-size", type=int, default=64, help="episodes simulated at once")
@@ -303,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _check_args(args)
         return args.func(args)
-    except (ScenarioError, UsageError) as exc:
+    except (ScenarioError, UsageError, CheckpointError) as exc:
         err_console.print(f"error: {exc}", highlight=False, soft_wrap=True)
         return 2
 

@@ -20,13 +20,30 @@ Controller = Callable[[ScenarioBatch, SimState, torch.Tensor], torch.Tensor]
 """Maps (batch, state, observations (B, N, O)) to actions (B, N, 2) in physical units."""
 
 
-def make_controller(name: str, cfg: SimConfig) -> Controller:
-    """Controllers known to the CLI by name."""
+def make_controller(name: str, cfg: SimConfig, checkpoint_dir: str | None = None) -> Controller:
+    """Controllers known to the CLI by name.
+
+    ``scripted`` and ``zero`` need nothing; ``policy`` loads ``checkpoint_dir`` (default: the
+    shipped DMPS-MAPPO model); a variant name (``dmps``, ``vanilla``, ...) loads that variant's
+    first shipped seed.
+    """
     if name == "scripted":
         return lambda batch, state, obs: scripted_action(batch, state, cfg)
     if name == "zero":
         return lambda batch, state, obs: torch.zeros(*state.speed_mps.shape, 2, dtype=state.speed_mps.dtype)
-    raise ValueError(f"unknown controller {name!r} (known: scripted, zero)")
+    from controllers.variants import VARIANTS
+    from dmps_verify.policies import default_policy, load_policy, shipped_seeds
+
+    if name == "policy":
+        return load_policy(checkpoint_dir) if checkpoint_dir else default_policy()
+    if name in VARIANTS:
+        seeds = shipped_seeds(name)
+        if not seeds:
+            raise ValueError(
+                f"no shipped checkpoint for {name!r}; train one or pass --controller policy --checkpoint DIR"
+            )
+        return load_policy(seeds[0])
+    raise ValueError(f"unknown controller {name!r} (known: scripted, zero, policy, {', '.join(VARIANTS)})")
 
 
 def scenarios_for(spec: str, episodes: int, seed: int) -> list[Scenario]:

@@ -83,3 +83,15 @@ def test_evaluate_writes_tables_and_plots(tmp_path):
     ):
         assert (res / fig).stat().st_size > 5_000
     assert main(["evaluate", "--variants", "am", "--models", str(models), "--out", str(res)]) == 2
+
+
+def test_simulate_with_trained_policy_and_tampered_checkpoint(tmp_path):
+    out = tmp_path / "m"
+    assert main(["train", "--variant", "dmps", "--out", str(out), *TINY]) == 0
+    sim_out = tmp_path / "sim"
+    args = ["simulate", "--scenario", "light", "--episodes", "1", "--lidar-beams", "32"]
+    assert main([*args, "--controller", "policy", "--checkpoint", str(out), "--out", str(sim_out)]) == 0
+    assert (sim_out / "metrics.json").exists()
+    st = out / "final.safetensors"
+    st.write_bytes(st.read_bytes()[:-100])
+    assert main([*args, "--controller", "policy", "--checkpoint", str(out), "--out", str(tmp_path / "x")]) == 2
