@@ -105,19 +105,26 @@ class DMPSModel(nn.Module):
         return self.step_costs(obs, action, horizon).amax(-1)
 
 
+FORWARD_MAX_AGENTS = 256
+
+
 def cost_and_grad(
     model: DMPSModel,
     obs: torch.Tensor,
     action: torch.Tensor,
     mask: torch.Tensor | None = None,
-    method: str = "forward",
+    method: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """C, dC/da (masked) and the per-step costs at ``action`` (normalised units).
 
     ``method="autograd"`` backpropagates through the unroll (the reference); ``"forward"``
     carries the tangents dz_k/da alongside z_k (forward-mode, A = 2 columns), which needs no
-    graph and far fewer small ops. Both give the same gradient (tests/test_dmps.py).
+    graph and far fewer small ops. Both give the same gradient (tests/test_dmps.py). ``"auto"``
+    takes forward-mode for up to ``FORWARD_MAX_AGENTS`` agents (latency-bound: one scene) and
+    autograd above (throughput-bound: its large matrix products win; see docs/BENCHMARKS.md).
     """
+    if method == "auto":
+        method = "forward" if action[..., 0].numel() <= FORWARD_MAX_AGENTS else "autograd"
     if method == "forward":
         return _cost_and_grad_forward(model, obs, action, mask)
     if method != "autograd":
@@ -183,7 +190,7 @@ def correct(
     action: torch.Tensor,
     mask: torch.Tensor | None = None,
     alpha: float | None = None,
-    method: str = "forward",
+    method: str = "auto",
 ) -> CorrectionResult:
     """The one-step projected gradient correction a' = clip(a - alpha * dC/da, -1, 1).
 

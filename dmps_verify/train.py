@@ -78,6 +78,8 @@ class TrainArgs:
     """Samples of each minibatch the predicted-cost term is evaluated on."""
     dmps_columns: int = 384
     """Agent sequences per iteration the latent model and critic are trained on."""
+    dmps_passes: int = 1
+    """Gradient steps of the latent model and critic per iteration."""
     fixed_push: float = 0.5
     """dmps-no-grad: normalised braking added when C exceeds ``push_threshold``."""
     push_threshold: float = 0.3
@@ -405,7 +407,7 @@ class Trainer:
         cols = cols[torch.randperm(len(cols), generator=self.gen)[: self.args.dmps_columns]]
         obs, acts, target, valid = obs[:, cols], acts[:, cols], target[:, cols], valid[:, cols]
         out = {}
-        for _ in range(2):
+        for _ in range(self.args.dmps_passes):
             losses = dmps_losses(self.agents.dmps, obs, acts, target, valid)
             self.dmps_opt.zero_grad()
             losses["total"].backward()
