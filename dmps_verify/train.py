@@ -445,8 +445,10 @@ class Trainer:
             "episode_stats": self.episode_stats,
         }
 
-    def save(self, name: str = "latest") -> Path:
-        return checkpoint.save(self.args.out, name, self.state(), self.info())
+    def save(self, name: str = "latest", weights_only: bool = False) -> Path:
+        """``latest`` carries everything needed to resume; ``final`` (weights_only) just the networks."""
+        state = {"agents": self.agents.state_dict()} if weights_only else self.state()
+        return checkpoint.save(self.args.out, name, state, self.info())
 
     def restore(self, name: str = "latest") -> None:
         state, info = checkpoint.load(self.args.out, name)
@@ -505,7 +507,7 @@ def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None
         if tr.iteration % args.checkpoint_every == 0:
             tr.save()
     tr.save()
-    tr.save("final")
+    tr.save("final", weights_only=True)
     if writer is not None:
         writer.close()
     return tr

@@ -24,5 +24,7 @@ PY
     start=$(date +%s)
     .venv/bin/dmps-verify train --variant "$variant" --seed "$seed" --steps "$STEPS" --out "$out" --compile --resume
     printf '%s\t%s\t%s\t%s\n' "$variant" "$seed" "$STEPS" "$(( $(date +%s) - start ))" >> runs/train_times.tsv
+    rm -f "$out/latest.safetensors" "$out/latest.json"  # ship the weights only; resume state is not needed
+    rm -rf "$out/tb"
   done
 done

@@ -8,6 +8,7 @@ import torch
 from controllers.variants import VARIANTS
 from dmps_verify import checkpoint
 from dmps_verify.cli import main
+from dmps_verify.policies import load_policy
 from dmps_verify.train import TrainArgs, Trainer
 
 TINY = ["--steps", "4800", "--num-envs", "4", "--rollout-len", "12", "--checkpoint-every", "1"]
@@ -26,10 +27,14 @@ def test_train_save_resume_load(variant, tmp_path):
     assert info2["iteration"] == 6 and len(info2["history"]) == 6
     # Load into a fresh trainer: weights identical to the saved ones.
     tr = Trainer(TrainArgs(**info2["args"]))
-    tr.restore("final")
+    tr.restore("latest")
+    assert tr.iteration == 6
     state, _ = checkpoint.load(out, "final")
+    assert set(state) == {"agents"}  # the shipped file holds the networks only
+    policy = load_policy(out)
     for name, tensor in tr.agents.state_dict().items():
         assert torch.equal(tensor, state["agents"][name])
+        assert torch.equal(tensor, policy.agents.state_dict()[name])
     if variant.startswith("dmps"):
         assert "dmps/critic" in info2["history"][-1]
 
