@@ -106,7 +106,7 @@ def run_episodes(
             for name, value in res.terms.items():
                 term_sums[name] = term_sums.get(name, 0.0) + float(value.sum())
             _snapshot(env, keep, frames)
-        parts.append(outcomes(env.batch, env.state, cfg.dt_s, episode_offset=start))
+        parts.append(outcomes(env.batch, env.state, cfg.dt_s, episode_offset=start, energy=cfg.energy))
         for k in keep:
             traces[start + k] = Trace(
                 poses=np.stack([f[0] for f in frames[k]]),

@@ -7,7 +7,8 @@
 - Average delay: (finish time - scheduled spawn time) - free-flow time, over finished agents
   (a spawn deferred because the entry was blocked counts as delay).
 - Energy: net battery energy of vehicles (traction drawn / drivetrain efficiency, minus
-  recovered braking energy), per distance driven, in kWh/100 km; and the RMS of longitudinal jerk.
+  recovered braking energy, plus the kinetic energy at entry less that at the end over the
+  drivetrain efficiency), per distance driven, in kWh/100 km; and the RMS of longitudinal jerk.
 - Robustness: the minimum signed distance between active footprints over an episode.
 
 Rates use the Wilson score interval.
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from sim.config import EnergyConfig
 from sim.state import COLLIDED, EMPTY, FINISHED, OFFROAD, WAITING, ScenarioBatch, SimState
 
 Z95 = 1.959963984540054
@@ -72,7 +74,25 @@ class AgentOutcomes:
     """Per episode, not per agent."""
 
 
-def outcomes(batch: ScenarioBatch, state: SimState, dt_s: float, episode_offset: int = 0) -> AgentOutcomes:
+def net_energy_j(batch: ScenarioBatch, state: SimState, energy: EnergyConfig | None = None) -> torch.Tensor:
+    """(B, N) net battery energy, J: traction drawn - braking recovered + (KE_entry - KE_end) / eta.
+
+    A vehicle enters at its initial speed and ends (or is cut off by the limit) at some speed;
+    the kinetic-energy term books the difference at the drivetrain efficiency, so braking from
+    the entry speed cannot show as energy gained and a vehicle leaving at speed is not charged
+    for the speed it keeps.
+    """
+    e = energy or EnergyConfig()
+    ke_in = 0.5 * e.mass_kg * batch.init_speed_mps.to(torch.float64).square()
+    ke_end = 0.5 * e.mass_kg * state.speed_mps.to(torch.float64).square()
+    entered = state.spawn_step >= 0
+    ke_term = torch.where(entered & batch.is_vehicle, (ke_in - ke_end) / e.drivetrain_efficiency, 0.0)
+    return (state.energy_pos_j - state.energy_regen_j).to(torch.float64) + ke_term
+
+
+def outcomes(
+    batch: ScenarioBatch, state: SimState, dt_s: float, episode_offset: int = 0, energy: EnergyConfig | None = None
+) -> AgentOutcomes:
     """Per-agent outcomes of finished (or time-limited) episodes."""
     status = state.status
     present = status != EMPTY
@@ -82,7 +102,7 @@ def outcomes(batch: ScenarioBatch, state: SimState, dt_s: float, episode_offset:
     delay = t_end - batch.spawn_t_s.to(torch.float64) - batch.free_flow_s.to(torch.float64)
     ep = torch.arange(b)[:, None].expand(b, n) + episode_offset
     iv = batch.is_vehicle.expand(b, n)
-    m = spawned
+    m = present  # every agent of the scenario; those that never entered have spawned = False
 
     def pick(x):
         return x[m].detach().cpu().numpy()
@@ -98,7 +118,7 @@ def outcomes(batch: ScenarioBatch, state: SimState, dt_s: float, episode_offset:
         hit_rr=pick(state.hit_rr),
         offroad=pick(status == OFFROAD),
         delay_s=pick(delay),
-        energy_net_j=pick((state.energy_pos_j - state.energy_regen_j).to(torch.float64)),
+        energy_net_j=pick(net_energy_j(batch, state, energy)),
         distance_m=pick(state.distance_m.to(torch.float64)),
         jerk_sq_sum=pick(state.jerk_sq_sum.to(torch.float64)),
         jerk_count=pick(state.jerk_count.to(torch.float64)),
@@ -113,10 +133,16 @@ def merge(parts: list[AgentOutcomes]) -> AgentOutcomes:
 
 
 def summarize(o: AgentOutcomes, n_episodes: int) -> dict:
-    """The metrics dict written to ``metrics.json``."""
-    n = int(o.spawned.sum())
+    """The metrics dict written to ``metrics.json``.
+
+    Collision rates count agents spawned; the success rate counts every agent of the scenarios,
+    so an agent whose entry stayed blocked until the time limit is a failure, not left out.
+    """
+    spawned = o.spawned.astype(bool)
+    n = int(spawned.sum())
+    n_all = len(spawned)
     finished = o.finished.astype(bool)
-    veh = o.is_vehicle.astype(bool)
+    veh = o.is_vehicle.astype(bool) & spawned
     delays = o.delay_s[finished]
     dist_v = o.distance_m[veh].sum()
     energy_v = o.energy_net_j[veh].sum()
@@ -129,7 +155,8 @@ def summarize(o: AgentOutcomes, n_episodes: int) -> dict:
         "vv_collision_rate": rate(int(o.hit_vv.sum()), n),
         "rr_collision_rate": rate(int(o.hit_rr.sum()), n),
         "episode_collision_rate": rate(len(collided_eps), n_episodes),
-        "success_rate": rate(int(finished.sum()), n),
+        "success_rate": rate(int(finished.sum()), n_all),
+        "never_spawned_rate": rate(n_all - n, n_all),
         "offroad_rate": rate(int(o.offroad.sum()), n),
         "avg_delay_s": {"value": float(delays.mean()) if len(delays) else float("nan"), "of": int(len(delays))},
         "energy_kwh_per_100km": {
@@ -147,4 +174,5 @@ def summarize(o: AgentOutcomes, n_episodes: int) -> dict:
         },
         "episodes": n_episodes,
         "agents_spawned": n,
+        "agents_total": n_all,
     }
