@@ -74,3 +74,18 @@ def test_discrete_contacts_reported_per_step():
     poses[1, 1] = (2.5, 0, 0)  # now 2.5 - 0.35 = 2.15 < 2.35: overlap
     found = fcl_check.check_trajectory(poses, active, half)
     assert [(c.kind, c.step) for c in found] == [("discrete", 1)]
+
+
+def test_simulator_collisions_are_confirmed_by_fcl():
+    from dmps_verify.simulate import make_controller, run_episodes
+    from sim.config import SimConfig
+    from sim.scenario import generate
+
+    cfg = SimConfig(lidar_beams=0)
+    result = run_episodes([generate("dense", 0)], make_controller("scripted", cfg), cfg, record=[0])
+    trace = result.traces[0]
+    collided = set(np.nonzero(trace.status[-1] == 3)[0].tolist())
+    assert collided  # this episode has collisions (8 agents, 4 pairs)
+    contacts = fcl_check.check_trajectory(trace.poses, trace.on_map(), trace.half, swept=False)
+    confirmed = {c.i for c in contacts} | {c.j for c in contacts}
+    assert confirmed == collided
