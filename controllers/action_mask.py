@@ -19,6 +19,7 @@ import torch
 
 from sim.config import SimConfig
 from sim.dynamics import vehicle_step
+from sim.sensors import gather_partners, nearest_partners
 
 VEHICLE_ACCELS = (-8.0, -4.0, -2.0, 0.0, 1.5, 3.0)
 VEHICLE_STEERS = (-0.1, 0.0, 0.1)
@@ -75,19 +76,12 @@ def action_mask(batch, state, cfg: SimConfig, params: MaskParams = MaskParams())
     off, rad = disc_offsets(iv, cfg)
     off, rad = off.to(dtype), rad.to(dtype)
     k = min(params.k_nearest, n - 1)
-    active = state.active
-    # k nearest active others by centre distance: (B, N, k)
-    d = (state.pos_m[:, None] - state.pos_m[:, :, None]).norm(dim=-1)
-    d = d.masked_fill(~(active[:, None, :] & active[:, :, None]) | torch.eye(n, dtype=torch.bool), math.inf)
-    near_d, idx = torch.topk(d, k, dim=-1, largest=False)
-    near_ok = torch.isfinite(near_d)  # (B, N, k)
+    idx, near_ok = nearest_partners(state.pos_m, state.active, k)  # (B, N, k)
     cos_h, sin_h = torch.cos(state.heading_rad), torch.sin(state.heading_rad)
     vel = state.speed_mps[..., None] * torch.stack((cos_h, sin_h), -1)
 
-    def gather(x):  # (B, N, ...) -> (B, N, k, ...)
-        flat = x[:, None].expand(b, n, *x.shape[1:])
-        ix = idx.reshape(b, n, k, *([1] * (x.dim() - 2))).expand(b, n, k, *x.shape[2:])
-        return torch.gather(flat, 2, ix)
+    def gather(x):
+        return gather_partners(x, idx)
 
     o_pos, o_vel, o_hd = gather(state.pos_m), gather(vel), gather(state.heading_rad)
     o_off, o_rad = off[idx], rad[idx]  # (B, N, k, 3), (B, N, k)

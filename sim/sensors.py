@@ -96,6 +96,35 @@ def proprioception(state, batch, cfg: SimConfig, low: torch.Tensor, high: torch.
     return feats
 
 
+def nearest_partners(
+    pos_m: torch.Tensor, active: torch.Tensor, k: int, range_m: float = math.inf
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k nearest other active agents of each agent, by centre distance.
+
+    Args:
+        pos_m: (B, N, 2) centres; active: (B, N); k <= N - 1.
+
+    Returns:
+        idx (B, N, k) partner slots, nearest first, and valid (B, N, k): the partner is active,
+        within ``range_m`` and not the agent itself (slots beyond the available partners are
+        invalid).
+    """
+    n = active.shape[-1]
+    dist = (pos_m[:, None, :, :] - pos_m[:, :, None, :]).norm(dim=-1)  # (B, N, N)
+    eligible = active[:, None, :] & active[:, :, None] & (dist <= range_m)
+    eligible &= ~torch.eye(n, dtype=torch.bool, device=dist.device)
+    near_d, idx = torch.topk(torch.where(eligible, dist, math.inf), k, dim=-1, largest=False)
+    return idx, torch.isfinite(near_d)
+
+
+def gather_partners(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Values of the partners: x (B, N, ...) and idx (B, N, k) -> (B, N, k, ...)."""
+    b, n, k = idx.shape
+    flat = x[:, None].expand(b, n, *x.shape[1:])
+    ix = idx.reshape(b, n, k, *([1] * (x.dim() - 2))).expand(b, n, k, *x.shape[2:])
+    return torch.gather(flat, 2, ix)
+
+
 def object_list(state, batch, cfg: SimConfig) -> torch.Tensor:
     """(B, N, k, 9) the k nearest active agents within range, in the ego frame.
 
@@ -107,22 +136,13 @@ def object_list(state, batch, cfg: SimConfig) -> torch.Tensor:
     dtype = state.pos_m.dtype
     if k <= 0:
         return torch.zeros(b, n, cfg.k_nearest, 9, dtype=dtype)
-    active = state.active
-    d = state.pos_m[:, None, :, :] - state.pos_m[:, :, None, :]  # (B, N, N, 2), j relative to i
-    dist = d.norm(dim=-1)
-    eligible = active[:, None, :] & active[:, :, None] & (dist <= cfg.object_range_m)
-    eligible &= ~torch.eye(n, dtype=torch.bool, device=dist.device)
-    key = torch.where(eligible, dist, math.inf)
-    near_d, idx = torch.topk(key, k, dim=-1, largest=False)  # (B, N, k)
-    valid = torch.isfinite(near_d)
+    idx, valid = nearest_partners(state.pos_m, state.active, k, cfg.object_range_m)
 
-    def gather(x):  # (B, N, ...) values of the partners -> (B, N, k, ...)
-        flat = x[:, None].expand(b, n, *x.shape[1:])
-        ix = idx.reshape(b, n, k, *([1] * (x.dim() - 2))).expand(b, n, k, *x.shape[2:])
-        return torch.gather(flat, 2, ix)
+    def gather(x):
+        return gather_partners(x, idx)
 
     c, s = torch.cos(state.heading_rad)[..., None], torch.sin(state.heading_rad)[..., None]
-    rel = torch.gather(d, 2, idx[..., None].expand(b, n, k, 2))
+    rel = gather(state.pos_m) - state.pos_m[:, :, None, :]
     vel = state.speed_mps[..., None] * torch.stack((torch.cos(state.heading_rad), torch.sin(state.heading_rad)), -1)
     dv = gather(vel) - vel[:, :, None, :]
     other_heading = gather(state.heading_rad)
