@@ -61,6 +61,10 @@ def cmd_simulate(args) -> int:
         raise UsageError(str(exc)) from None
     if hasattr(controller, "cfg"):  # a trained policy brings the config it was trained with
         cfg = controller.cfg
+    if args.shield == "cbf":
+        from controllers.shield import CBFShield
+
+        controller = CBFShield(controller, cfg)
     record = [0] if args.render else []
     with Progress(console=err_console, transient=True) as bar:
         task = bar.add_task("episodes", total=len(scenarios))
@@ -73,6 +77,9 @@ def cmd_simulate(args) -> int:
             progress=lambda done: bar.update(task, completed=done),
         )
     out = Path(args.out)
+    shield = getattr(controller, "stats", None)
+    if shield is not None:
+        result.metrics["shield"] = shield.as_dict()
     path = write_metrics(result.metrics, out)
     console.print(metrics_table(result.metrics, f"{args.controller} on {args.scenario}, {args.episodes} episodes"))
     console.print(f"wrote {path}")
@@ -139,6 +146,32 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def _train_overrides(pairs: list[str]) -> dict:
+    """``--set name=value`` pairs, typed by the TrainArgs field they name."""
+    import dataclasses
+
+    from dmps_verify.train import TrainArgs
+
+    types = {f.name: f.type for f in dataclasses.fields(TrainArgs)}
+    out = {}
+    for pair in pairs:
+        name, sep, raw = pair.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in types:
+            raise UsageError(f"--set {pair!r}: expected NAME=VALUE with NAME one of {', '.join(types)}")
+        kind = types[name] if isinstance(types[name], str) else types[name].__name__
+        try:
+            if kind == "bool":
+                if raw.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(raw)
+                out[name] = raw.lower() in ("true", "1")
+            else:
+                out[name] = {"int": int, "float": float, "str": str}[kind](raw)
+        except ValueError:
+            raise UsageError(f"--set {pair!r}: {name} takes a {kind}") from None
+    return out
+
+
 def cmd_train(args) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -156,6 +189,7 @@ def cmd_train(args) -> int:
             compile=args.compile,
             dmps_latent=args.dmps_latent,
             checkpoint_every=args.checkpoint_every,
+            **_train_overrides(args.set),
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -244,8 +278,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="run episodes and write metrics.json")
     s.add_argument("--scenario", default="dense", help=f"a density ({', '.join(DENSITIES)}) or a scenario JSON file")
     s.add_argument("--episodes", type=int, default=20)
-    s.add_argument("--controller", default="scripted", help="scripted, zero, policy, or a variant name (dmps, ...)")
+    s.add_argument(
+        "--controller",
+        default="scripted",
+        help="scripted, zero, cbf (scripted + CBF-QP), policy, or a variant name (dmps, ...)",
+    )
     s.add_argument("--checkpoint", default="", help="with --controller policy: a training output folder")
+    s.add_argument("--shield", default="none", choices=("none", "cbf"), help="pass every action through the CBF-QP")
     s.add_argument("--seed", type=int, default=0, help="seed of the first generated scenario")
     s.add_argument("--out", default="runs/simulate")
     s.add_argument("--batch-size", type=int, default=64, help="episodes simulated at once")
@@ -265,6 +304,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--checkpoint-every", type=int, default=10, help="iterations between checkpoints")
     s.add_argument("--compile", action="store_true", help="compile the simulator kernels")
     s.add_argument("--resume", action="store_true", help="continue from OUT/latest if present")
+    s.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="any other TrainArgs field, e.g. --set epochs=4 --set minibatches=8 (repeatable)",
+    )
     s.set_defaults(func=cmd_train)
 
     s = sub.add_parser("evaluate", help="evaluate the shipped models: Tables I and II and the plots")

@@ -23,12 +23,16 @@ Controller = Callable[[ScenarioBatch, SimState, torch.Tensor], torch.Tensor]
 def make_controller(name: str, cfg: SimConfig, checkpoint_dir: str | None = None) -> Controller:
     """Controllers known to the CLI by name.
 
-    ``scripted`` and ``zero`` need nothing; ``policy`` loads ``checkpoint_dir`` (default: the
+    ``scripted`` and ``zero`` need nothing; ``cbf`` is the scripted controller behind the CBF-QP; ``policy`` loads ``checkpoint_dir`` (default: the
     shipped DMPS-MAPPO model); a variant name (``dmps``, ``vanilla``, ...) loads that variant's
     first shipped seed.
     """
     if name == "scripted":
         return lambda batch, state, obs: scripted_action(batch, state, cfg)
+    if name == "cbf":
+        from controllers.shield import CBFShield
+
+        return CBFShield(lambda batch, state, obs: scripted_action(batch, state, cfg), cfg)
     if name == "zero":
         return lambda batch, state, obs: torch.zeros(*state.speed_mps.shape, 2, dtype=state.speed_mps.dtype)
     from controllers.variants import VARIANTS

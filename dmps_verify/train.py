@@ -66,6 +66,8 @@ class TrainArgs:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     hidden: int = 128
+    log_std_init: float = -0.5
+    """Initial log standard deviation of the Gaussian actors, normalised action units."""
     lidar_beams: int = 32
     dmps_latent: int = 64
     """Latent size of the shipped DMPS model (the paper's 256 is ``--dmps-latent 256``)."""
@@ -114,8 +116,8 @@ class Agents(nn.Module):
             self.actor_v = CategoricalActor(obs_dim, len(vehicle_actions()), args.hidden)
             self.actor_r = CategoricalActor(obs_dim, len(robot_actions()), args.hidden)
         else:
-            self.actor_v = GaussianActor(obs_dim, 2, args.hidden)
-            self.actor_r = GaussianActor(obs_dim, 1, args.hidden)
+            self.actor_v = GaussianActor(obs_dim, 2, args.hidden, args.log_std_init)
+            self.actor_r = GaussianActor(obs_dim, 1, args.hidden, args.log_std_init)
         self.critic_v = Critic(obs_dim, g, args.hidden)
         self.critic_r = Critic(obs_dim, g, args.hidden)
         self.vnorm_v, self.vnorm_r = ValueNorm(), ValueNorm()

@@ -54,6 +54,12 @@ class RewardConfig:
 
     goal: float = 10.0
     """Sparse reward on reaching the goal."""
+    progress: float = 5.0
+    """Dense part of r_goal: this weight times the fraction of the route covered in the step.
+
+    It is potential-based shaping (Ng et al., 1999) with potential ``progress * s / L``, so it does
+    not change which policies are optimal; it tells an agent early that driving on pays. Without it
+    the policies we trained learned to stop near the entries (docs/RESULTS.md)."""
     time_per_step: float = 0.01
     """Penalty per active step."""
     comfort: float = 0.05

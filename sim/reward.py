@@ -2,7 +2,9 @@
 
     R_i = r_goal + r_time + r_comfort + r_proximity (+ the collision and off-road penalties)
 
-- r_goal = w_goal on the step the agent reaches its goal.
+- r_goal = w_goal on the step the agent reaches its goal; logged as ``goal``. Its dense part,
+  logged as ``progress``, is w_progress * (s_t+1 - s_t) / L: potential-based shaping with the
+  fraction of the route done as the potential.
 - r_time = -w_time on every active step.
 - r_comfort = -w_comfort * sum_c ((a_t,c - a_{t-1},c) / 2)^2 in normalised action units
   (a jerk penalty: the change of the command over one step, scaled so that a full swing is 1).
@@ -17,7 +19,7 @@ import torch
 
 from sim.config import RewardConfig
 
-TERMS = ("goal", "time", "comfort", "proximity", "collision", "offroad")
+TERMS = ("goal", "progress", "time", "comfort", "proximity", "collision", "offroad")
 
 
 def pair_weights(is_vehicle: torch.Tensor, cfg: RewardConfig, dtype) -> tuple[torch.Tensor, torch.Tensor]:
@@ -41,6 +43,7 @@ def reward_terms(
     finished: torch.Tensor,
     collided: torch.Tensor,
     offroad: torch.Tensor,
+    progress_frac: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Per-agent terms, each (B, N); zero for agents that were not active this step.
 
@@ -50,6 +53,7 @@ def reward_terms(
         pair_sd: (B, N, N) signed distances after the step; pair_active: (B, N, N) both active.
         weights, safe_m: (N, N) from ``pair_weights``.
         finished, collided, offroad: (B, N) events of this step.
+        progress_frac: (B, N) fraction of the route covered in this step (zero if not given).
     """
     dtype = pair_sd.dtype
     act = active.to(dtype)
@@ -58,6 +62,7 @@ def reward_terms(
     closeness = torch.where(pair_active, closeness, 0.0).sum(-1)
     return {
         "goal": cfg.goal * finished.to(dtype),
+        "progress": cfg.progress * (progress_frac * act if progress_frac is not None else torch.zeros_like(act)),
         "time": -cfg.time_per_step * act,
         "comfort": -cfg.comfort * jerk * act,
         "proximity": -cfg.proximity * closeness * act,

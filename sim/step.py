@@ -197,6 +197,7 @@ class Stepper:
             finished,
             collided,
             offroad,
+            (s_new - state.s_m) / batch.route_length_m,
         )
 
         # Episode statistics (vehicles: energy and jerk).

@@ -1,0 +1,403 @@
+"""CBF-QP safety filter: the minimal change of an agent's action that keeps barrier constraints.
+
+Which CBF: a **high-order CBF of order 2** (Xiao & Belta, CDC 2019; Ames et al., ECC 2019) on
+squared disc-centre distances, because position has relative degree 2 from acceleration. For an
+ego disc c and a neighbour disc o with radii summing to D (plus ``margin_m``):
+
+    h = |c - o|^2 - D^2,   h' = 2 (c - o).(c' - o'),   h'' = 2 |c' - o'|^2 + 2 (c - o).(c'' - o'')
+    h'' + (g1 + g2) h' + g1 g2 h >= 0                                               (1)
+
+The neighbours follow constant velocity (o'' = 0). The ego's disc acceleration is affine in the
+normalised action u = (u_a, u_d) (robots: u_a only):
+
+- robot on its corridor with unit direction e: c'' = a e, a = a_mid + a_half u_a;
+- vehicle (kinematic bicycle about the box centre, sim/dynamics.py), with course direction e and
+  normal n at the current slip angle, yaw rate r = v sin(beta) / l_r and disc offset o along the
+  heading: c'' = a e + (v^2 / l_r) sin(beta(delta)) n - o r^2 e_heading, where sin(beta(delta)) is
+  linearised at the nominal steering angle (the one approximation of the filter).
+
+Road edges (vehicles): h = (7 - r) - y_c and h = y_c + (7 - r), with the same order-2 condition.
+Speed bounds enter as input bounds, a in [max(a_min, -v / dt), min(a_max, (v_max - v) / dt)], the
+accelerations the discrete model can realise within one step.
+
+Each barrier row is scaled to unit norm in action space, so a slack is in normalised action units.
+The QP over x = (u_a, u_d, s):
+
+    min (u - u_nom)^T W (u - u_nom) + rho_q s^2 + rho_l s
+    s.t. A_i u + s >= b_i (barriers, road),  u_lo <= u <= u_hi,  s >= 0
+
+With rho_l large this is an exact penalty: when the hard constraints can be met, s = 0 and u is
+the hard QP's solution. OSQP first solves with s pinned to 0 (well conditioned); only if that is
+infeasible does it release s. A slack above ``max_slack`` means infeasible: the filter returns
+full braking (steering from the relaxed QP) and sets ``infeasible``. cvxpy solves the same QP in
+one go as the test reference (``solve_cvxpy``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from controllers.scene import ACTION_WEIGHT, Scene, disc_cover
+from sim.map import ROAD_EDGE_Y_M
+
+
+@dataclass(frozen=True)
+class CBFConfig:
+    """Settings of the CBF-QP filter."""
+
+    gamma1: float = 1.0
+    """First class-K gain of the order-2 HOCBF, 1/s."""
+    gamma2: float = 2.0
+    """Second class-K gain, 1/s."""
+    margin_m: float = 0.1
+    """Extra clearance added to the sum of disc radii, m."""
+    range_vehicle_m: float = 30.0
+    """Neighbours of a vehicle within this centre distance get barrier rows, m."""
+    range_robot_m: float = 12.0
+    max_neighbours: int = 6
+    max_rows: int = 40
+    """Barrier rows kept per agent (the pairs with the smallest h); the QP has a fixed shape."""
+    slack_quadratic: float = 100.0
+    slack_linear: float = 1000.0
+    """Exact-penalty weight of the slack (larger than any multiplier of the hard problem)."""
+    max_slack: float = 0.05
+    """A relaxed solution needing more slack than this (normalised units) is infeasible."""
+    eps: float = 1e-5
+    """OSQP absolute and relative tolerances (solutions are polished; an unpolished one is re-solved at 1e-9)."""
+
+    def __post_init__(self) -> None:
+        for name in ("gamma1", "gamma2", "range_vehicle_m", "range_robot_m", "slack_quadratic", "slack_linear"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"CBFConfig.{name} must be > 0")
+        if self.max_rows < 1 or self.max_neighbours < 1:
+            raise ValueError("CBFConfig.max_rows and max_neighbours must be >= 1")
+        if self.margin_m < 0 or self.max_slack < 0:
+            raise ValueError("CBFConfig.margin_m and max_slack must be >= 0")
+
+
+@dataclass(frozen=True)
+class CBFProblem:
+    """The QP for one agent at one step (normalised action units)."""
+
+    nominal: np.ndarray
+    """(2,) nominal action."""
+    A: np.ndarray
+    """(m, 2) unit-norm constraint rows (barriers, then road)."""
+    b: np.ndarray
+    """(m,) lower bounds: A u + s >= b."""
+    labels: tuple[str, ...]
+    """What each row is, e.g. ``agent 12 disc 0-0`` or ``road top disc 2``."""
+    u_lo: np.ndarray
+    u_hi: np.ndarray
+    is_vehicle: bool
+
+
+@dataclass(frozen=True)
+class CBFResult:
+    """What the filter decided for one agent (a record, never a bare action)."""
+
+    action: np.ndarray
+    """(2,) executed action, normalised units (the braking fallback when infeasible)."""
+    action_phys: np.ndarray
+    """(2,) the same in physical units (accel m/s^2, steering rad; robots: accel, 0)."""
+    qp_action: np.ndarray
+    """(2,) the QP's own solution (equal to ``action`` unless infeasible)."""
+    slack: float
+    status: str
+    """``optimal`` (hard constraints met), ``relaxed`` (slack <= max_slack), ``infeasible``
+    (braking fallback) or ``solver_error`` (braking fallback)."""
+    infeasible: bool
+    active: tuple[str, ...]
+    """Labels of the rows that hold with equality (within 1e-6) at the QP solution."""
+    solve_ms: float
+    iterations: int
+    n_rows: int
+
+
+def _bounds(scene: Scene, i: int) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Input bounds in normalised units (speed bounds folded in) and the accel map a = mid + half u."""
+    cfg = scene.cfg
+    p = cfg.vehicle if scene.is_vehicle[i] else cfg.robot
+    mid, half = 0.5 * (p.accel_max_mps2 + p.accel_min_mps2), 0.5 * (p.accel_max_mps2 - p.accel_min_mps2)
+    v, dt = scene.speed_mps[i], cfg.dt_s
+    a_lo = max(p.accel_min_mps2, -v / dt)
+    a_hi = min(p.accel_max_mps2, (p.speed_max_mps - v) / dt)
+    a_hi = max(a_hi, a_lo)
+    lo = np.array([(a_lo - mid) / half, -1.0 if scene.is_vehicle[i] else 0.0])
+    hi = np.array([(a_hi - mid) / half, 1.0 if scene.is_vehicle[i] else 0.0])
+    return lo, hi, mid, half
+
+
+def _neighbour_discs(scene: Scene, nb: np.ndarray):
+    """Disc centres, velocities (constant velocity) and radii of the neighbours' covers, stacked."""
+    vel = scene.velocity
+    cs, vs, rs, owner, kk = [], [], [], [], []
+    for j in nb:
+        cj = disc_cover(scene.half_extent_m[j])
+        e_j = np.array([math.cos(scene.heading_rad[j]), math.sin(scene.heading_rad[j])])
+        cs.append(scene.pos_m[j] + cj.offsets_m[:, None] * e_j)
+        vs.append(np.repeat(vel[j][None], len(cj.offsets_m), 0))
+        rs.append(np.full(len(cj.offsets_m), cj.radius_m))
+        owner.append(np.full(len(cj.offsets_m), j))
+        kk.append(np.arange(len(cj.offsets_m)))
+    if not cs:
+        z = np.zeros((0, 2))
+        return z, z, np.zeros(0), np.zeros(0, int), np.zeros(0, int)
+    return np.concatenate(cs), np.concatenate(vs), np.concatenate(rs), np.concatenate(owner), np.concatenate(kk)
+
+
+def build_problem(scene: Scene, i: int, nominal: np.ndarray, cfg: CBFConfig = CBFConfig()) -> CBFProblem:
+    """Barrier, road and input constraints of agent ``i`` (module doc, Eq. 1)."""
+    g1, g2 = cfg.gamma1, cfg.gamma2
+    veh = bool(scene.is_vehicle[i])
+    lo, hi, a_mid, a_half = _bounds(scene, i)
+    nominal = np.asarray(nominal, dtype=float).copy()
+    if not veh:
+        nominal[1] = 0.0
+    cover = disc_cover(scene.half_extent_m[i])
+    v = scene.speed_mps[i]
+    if veh:
+        l_r = 0.5 * scene.cfg.vehicle.wheelbase_m
+        steer_max = scene.cfg.vehicle.steer_max_rad
+        beta = math.atan(0.5 * math.tan(scene.steer_rad[i]))
+        psi = scene.heading_rad[i]
+        e_c = np.array([math.cos(psi + beta), math.sin(psi + beta)])
+        n_c = np.array([-e_c[1], e_c[0]])
+        e_h = np.array([math.cos(psi), math.sin(psi)])
+        n_h = np.array([-e_h[1], e_h[0]])
+        yaw = v * math.sin(beta) / l_r
+        # sin(beta(delta)) = t / sqrt(1 + t^2) with t = tan(delta) / 2, linearised at the nominal delta.
+        d_n = nominal[1] * steer_max
+        t = 0.5 * math.tan(d_n)
+        g = t / math.sqrt(1 + t * t)
+        dg = 0.5 / math.cos(d_n) ** 2 * (1 + t * t) ** -1.5
+        lat = v * v / l_r
+        # c''(u) = J u + k for each disc: columns d/du_a, d/du_d.
+        j_cols = np.stack((a_half * e_c, lat * dg * steer_max * n_c), -1)  # (2, 2)
+        k_base = a_mid * e_c + lat * (g - dg * d_n) * n_c
+        centres = scene.pos_m[i] + cover.offsets_m[:, None] * e_h  # (n, 2)
+        c_vel = v * e_c + cover.offsets_m[:, None] * yaw * n_h  # (n, 2)
+        k_disc = k_base - cover.offsets_m[:, None] * yaw**2 * e_h  # (n, 2)
+    else:
+        hd = scene.route_heading_rad[i]
+        e = np.array([math.cos(hd), math.sin(hd)])
+        j_cols = np.stack((a_half * e, np.zeros(2)), -1)
+        n_d = len(cover.offsets_m)
+        centres = scene.pos_m[i] + cover.offsets_m[:, None] * e
+        c_vel = np.repeat((v * e)[None], n_d, 0)
+        k_disc = np.repeat((a_mid * e)[None], n_d, 0)
+    rng = cfg.range_vehicle_m if veh else cfg.range_robot_m
+    nb = scene.neighbours(i, rng, cfg.max_neighbours)
+    o_c, o_v, o_r, owner, o_k = _neighbour_discs(scene, nb)
+    # Every ego disc against every neighbour disc: (n_ego, M) pairs.
+    dp = centres[:, None, :] - o_c[None]  # (n, M, 2)
+    dv = c_vel[:, None, :] - o_v[None]
+    big_d = cover.radius_m + o_r[None] + cfg.margin_m  # (1, M)
+    h = (dp * dp).sum(-1) - big_d**2
+    h_dot = 2 * (dp * dv).sum(-1)
+    row = 2 * dp @ j_cols  # (n, M, 2)
+    rhs = -2 * (dv * dv).sum(-1) - 2 * (dp * k_disc[:, None, :]).sum(-1) - (g1 + g2) * h_dot - g1 * g2 * h
+    n_e, n_m = h.shape
+    a_mat, b_vec, hs = row.reshape(-1, 2), rhs.reshape(-1), h.reshape(-1)
+    pair_e = np.repeat(np.arange(n_e), n_m)
+    pair_m = np.tile(np.arange(n_m), n_e)
+    if len(hs) > cfg.max_rows:
+        keep = np.sort(np.argsort(hs, kind="stable")[: cfg.max_rows])
+        a_mat, b_vec, pair_e, pair_m = a_mat[keep], b_vec[keep], pair_e[keep], pair_m[keep]
+    labels = [f"agent {int(owner[m])} disc {int(e)}-{int(o_k[m])}" for e, m in zip(pair_e, pair_m, strict=True)]
+    if veh:
+        # top: h = edge - y, h' = -y', h'' = -y''; bottom: h = y + edge, h' = y', h'' = y''.
+        edge = ROAD_EDGE_Y_M - cover.radius_m
+        sign = np.repeat(np.array([-1.0, 1.0])[None], len(centres), 0).reshape(-1)  # (2n,)
+        y = np.repeat(centres[:, 1], 2)
+        yd = np.repeat(c_vel[:, 1], 2)
+        ky = np.repeat(k_disc[:, 1], 2)
+        road_rows = sign[:, None] * j_cols[1][None]
+        road_rhs = -sign * ky - (g1 + g2) * sign * yd - g1 * g2 * (edge + sign * y)
+        a_mat = np.concatenate((a_mat, road_rows))
+        b_vec = np.concatenate((b_vec, road_rhs))
+        labels += [f"road {'top' if sg < 0 else 'bottom'} disc {k // 2}" for k, sg in enumerate(sign)]
+    norm = np.linalg.norm(a_mat, axis=1)
+    tiny = norm < 1e-9
+    # A row with no action dependence either holds or does not; keep it as a 0 >= b check.
+    scale = np.where(tiny, 1.0, norm)
+    a_mat, b_vec = a_mat / scale[:, None], b_vec / scale
+    return CBFProblem(nominal, a_mat, b_vec, tuple(labels), lo, hi, veh)
+
+
+@dataclass
+class _Solver:
+    """One OSQP instance of fixed shape: rows [constraints (max_rows + 6), u_a, u_d, s]."""
+
+    cfg: CBFConfig
+    n_con: int
+    prob: osqp.OSQP = field(init=False)
+    n_solves: int = 0
+    n_retries: int = 0
+
+    def __post_init__(self):
+        w = ACTION_WEIGHT
+        self.P = sp.csc_matrix(np.diag([2 * w[0], 2 * w[1], 2 * self.cfg.slack_quadratic]))
+        n = self.n_con
+        dense = np.ones((n + 3, 3))
+        dense[n:, :] = np.eye(3)
+        self.pattern = sp.csc_matrix(dense)  # all constraint entries stored, bounds rows identity
+        if self.pattern.nnz != 3 * (n + 1):
+            raise AssertionError("unexpected sparsity pattern")
+        self.prob = osqp.OSQP()
+        self.prob.setup(
+            P=self.P,
+            q=np.zeros(3),
+            A=self.pattern,
+            l=-np.inf * np.ones(n + 3),
+            u=np.inf * np.ones(n + 3),
+            eps_abs=self.cfg.eps,
+            eps_rel=self.cfg.eps,
+            max_iter=20000,
+            polishing=True,
+            warm_starting=True,
+            verbose=False,
+        )
+
+    def load(self, p: CBFProblem) -> np.ndarray:
+        n, m = self.n_con, len(p.b)
+        if m > n:
+            raise ValueError(f"CBF problem has {m} rows, the solver was built for {n}")
+        ax = np.zeros((n, 3))
+        ax[:m, :2] = p.A
+        ax[:m, 2] = 1.0
+        # CSC order: column by column, rows ascending (the bounds rows hold the identity).
+        vals = np.concatenate([np.append(ax[:, c], 1.0) for c in range(3)])
+        lower = np.full(n + 3, -np.inf)
+        lower[:m] = p.b
+        return vals, lower
+
+    def solve(self, p: CBFProblem, slack_free: bool):
+        vals, lower = self.load(p)
+        n = self.n_con
+        lower[n : n + 2] = p.u_lo
+        upper = np.full(n + 3, np.inf)
+        upper[n : n + 2] = p.u_hi
+        lower[n + 2] = 0.0
+        upper[n + 2] = np.inf if slack_free else 0.0
+        w = ACTION_WEIGHT
+        q = np.array([-2 * w[0] * p.nominal[0], -2 * w[1] * p.nominal[1], self.cfg.slack_linear])
+        self.prob.update(q=q, l=lower, u=upper, Ax=vals)
+        res = self.prob.solve()
+        self.n_solves += 1
+        if not (_status_ok(res) and res.info.status_polish == 1) and not _status_infeasible(res):
+            # Not polished, or out of iterations: once more from a cold start at tight tolerances.
+            self.prob.warm_start(x=np.zeros(3), y=np.zeros(self.n_con + 3))
+            self.prob.update_settings(eps_abs=1e-9, eps_rel=1e-9, max_iter=100000)
+            res = self.prob.solve()
+            self.prob.update_settings(eps_abs=self.cfg.eps, eps_rel=self.cfg.eps, max_iter=20000)
+            self.n_retries += 1
+        return res
+
+
+def _status_ok(res) -> bool:
+    return res.info.status_val in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+
+
+def _status_infeasible(res) -> bool:
+    return res.info.status_val in (
+        osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
+        osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
+    )
+
+
+class CBFFilter:
+    """The CBF-QP filter with its OSQP instances set up once and updated every decision.
+
+    One instance per agent slot (so each warm-starts from its own previous solution); call
+    ``filter(scene, i, nominal)`` for agent i.
+    """
+
+    def __init__(self, cfg: CBFConfig = CBFConfig()):
+        self.cfg = cfg
+        self._solvers: dict[int, _Solver] = {}
+
+    def solver(self, slot: int) -> _Solver:
+        if slot not in self._solvers:
+            self._solvers[slot] = _Solver(self.cfg, self.cfg.max_rows + 6)
+        return self._solvers[slot]
+
+    def solve_problem(self, p: CBFProblem, slot: int = 0, scene: Scene | None = None, i: int = 0) -> CBFResult:
+        t0 = time.perf_counter()
+        s = self.solver(slot)
+        res = s.solve(p, slack_free=False)
+        iters = res.info.iter
+        if _status_ok(res) and res.x is not None and np.all(np.isfinite(res.x)):
+            u, slack, status = res.x[:2].copy(), 0.0, "optimal"
+        else:
+            res = s.solve(p, slack_free=True)
+            iters += res.info.iter
+            if _status_ok(res) and np.all(np.isfinite(res.x)):
+                u, slack = res.x[:2].copy(), max(float(res.x[2]), 0.0)
+                status = "relaxed" if slack <= self.cfg.max_slack else "infeasible"
+            else:
+                u, slack, status = p.nominal.copy(), math.inf, "solver_error"
+        u = np.clip(u, p.u_lo, p.u_hi)
+        solve_ms = 1e3 * (time.perf_counter() - t0)
+        action = u.copy()
+        infeasible = status in ("infeasible", "solver_error")
+        if infeasible:
+            action = np.array([p.u_lo[0], u[1]])  # full braking the model can realise, QP's steering
+        resid = p.A @ u + min(slack, 1e9) - p.b if len(p.b) else np.zeros(0)
+        active = tuple(lbl for lbl, r in zip(p.labels, resid, strict=True) if abs(r) <= 1e-6)
+        return CBFResult(
+            action=action,
+            action_phys=_to_phys(action, p, scene, i),
+            qp_action=u,
+            slack=slack,
+            status=status,
+            infeasible=infeasible,
+            active=active,
+            solve_ms=solve_ms,
+            iterations=int(iters),
+            n_rows=len(p.b),
+        )
+
+    def filter(self, scene: Scene, i: int, nominal: np.ndarray) -> CBFResult:
+        """The filtered action of agent ``i`` of ``scene`` for a nominal action in normalised units."""
+        return self.solve_problem(build_problem(scene, i, nominal, self.cfg), slot=i, scene=scene, i=i)
+
+
+def _to_phys(u: np.ndarray, p: CBFProblem, scene: Scene | None, i: int) -> np.ndarray:
+    if scene is None:
+        return np.full(2, np.nan)
+    par = scene.cfg.vehicle if p.is_vehicle else scene.cfg.robot
+    mid, half = 0.5 * (par.accel_max_mps2 + par.accel_min_mps2), 0.5 * (par.accel_max_mps2 - par.accel_min_mps2)
+    steer = u[1] * scene.cfg.vehicle.steer_max_rad if p.is_vehicle else 0.0
+    return np.array([mid + half * u[0], steer])
+
+
+def solve_cvxpy(p: CBFProblem, cfg: CBFConfig = CBFConfig(), solver: str = "CLARABEL") -> tuple[np.ndarray, float, str]:
+    """The same QP through cvxpy in one go (slack free from the start): (u, slack, status)."""
+    import cvxpy as cp
+
+    # Components with equal bounds (a robot's unused steering) are constants, not variables: an
+    # interior-point method handles a zero-width box badly.
+    free = p.u_hi > p.u_lo
+    u_free = cp.Variable(int(free.sum()))
+    fixed = np.where(free, 0.0, p.u_lo)
+    sel = np.eye(2)[:, free]  # (2, n_free)
+    u = sel @ u_free + fixed
+    s = cp.Variable(nonneg=True)
+    w = ACTION_WEIGHT
+    obj = cp.sum(cp.multiply(w, cp.square(u - p.nominal))) + cfg.slack_quadratic * cp.square(s) + cfg.slack_linear * s
+    cons = [u_free >= p.u_lo[free], u_free <= p.u_hi[free]]
+    if len(p.b):
+        cons.append(p.A @ u + s >= p.b)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    if solver == "CLARABEL":
+        prob.solve(solver=solver, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9, max_iter=500)
+    else:
+        prob.solve(solver=solver)
+    return sel @ np.asarray(u_free.value, dtype=float) + fixed, float(s.value), prob.status

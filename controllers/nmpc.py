@@ -1,0 +1,471 @@
+"""Sampled nonlinear MPC (CasADi Opti + IPOPT): the reference "optimal safe action".
+
+For one ego agent, with normalised inputs u_k (vehicles: acceleration and steering; robots:
+acceleration) over k = 0..H-1:
+
+    min  (u_0 - a_nom)^T W (u_0 - a_nom) + rho * sum_{k=1}^{H-1} |u_k - u_{k-1}|^2
+    s.t. x_{k+1} = F(x_k, u_k)                 the simulator's own discrete model (sim/dynamics.py)
+         0 <= v_k <= v_max,  -1 <= u_k <= 1
+         |c_d(x_k) - o_m,k|^2 >= (r_d + r_m + margin)^2   for every ego disc d, obstacle disc m, k >= 1
+         |y of c_d(x_k)| <= 7 - r_d                        (vehicles: road edges)
+         u_0 = u_fixed                                    (only in the fixed-first-action mode)
+
+F is the midpoint kinematic bicycle for vehicles and s' = v along the corridor for robots; the
+simulator's speed clamp becomes the bound 0 <= v <= v_max, which describes the same reachable
+trajectories. Obstacles are the disc covers (controllers/scene.py) of the other agents along given
+predicted poses (constant velocity or replayed). Each problem is built once per (class, H, mode)
+and re-solved with new parameters. Multi-start (``solve_multistart``) runs IPOPT from several
+initial guesses; the best feasible solution, re-checked independently against the exact model
+and then with FCL on exact boxes, is the MPC-optimal safe action.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+import torch
+
+from controllers.scene import ACTION_WEIGHT, Prediction, Scene, disc_cover
+from sim.config import SimConfig
+from sim.dynamics import path_step, vehicle_step
+from sim.fcl_check import check_trajectory
+from sim.map import ROAD_EDGE_Y_M
+
+
+@dataclass(frozen=True)
+class NMPCConfig:
+    """Settings of the sampled NMPC."""
+
+    horizon: int = 10
+    """Steps of dt (10 is DMPS's horizon; 30 is the long reference)."""
+    rho: float = 0.1
+    """Weight of the input smoothness term."""
+    margin_m: float = 0.05
+    """Clearance added to the sum of disc radii, m."""
+    max_obstacle_discs: int = 24
+    """Obstacle discs the problem is built for; unused ones are parked far away."""
+    feasibility_tol: float = 1e-5
+    """Largest constraint violation (m^2 for discs, m for the road) of a solution called feasible."""
+    max_iter: int = 300
+    random_starts: int = 2
+    """Random initial guesses in addition to the named ones."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError("NMPCConfig.horizon must be >= 1")
+        if self.rho < 0 or self.margin_m < 0:
+            raise ValueError("NMPCConfig.rho and margin_m must be >= 0")
+        if self.max_obstacle_discs < 1 or self.max_iter < 1 or self.random_starts < 0:
+            raise ValueError("NMPCConfig.max_obstacle_discs, max_iter must be >= 1, random_starts >= 0")
+
+
+@dataclass(frozen=True)
+class MPCProblem:
+    """One ego agent's NMPC instance (inputs in normalised units)."""
+
+    is_vehicle: bool
+    x0: np.ndarray
+    """Vehicles: (x, y, heading, speed); robots: (s, speed)."""
+    nominal: np.ndarray
+    """(2,) nominal action (robots: second component ignored)."""
+    obstacles_xy: np.ndarray
+    """(H + 1, M, 2) obstacle disc centres."""
+    obstacles_r: np.ndarray
+    """(M,) their radii."""
+    half_extent_m: np.ndarray
+    """(2,) the ego's box."""
+    route: tuple[float, float, float]
+    """Robots: entry x, entry y, heading of the corridor; vehicles: unused."""
+    prediction: Prediction
+    """The obstacles' predicted poses (for the FCL re-check)."""
+    sim_cfg: SimConfig
+
+
+def problem_from_scene(scene: Scene, i: int, nominal, prediction: Prediction) -> MPCProblem:
+    """The NMPC problem of agent ``i`` given the other agents' predicted poses."""
+    h = prediction.poses.shape[0] - 1
+    xy, rr = [], []
+    for m, j in enumerate(prediction.agents):
+        cov = disc_cover(prediction.half_extent_m[m])
+        hd = prediction.poses[:, m, 2]
+        e = np.stack((np.cos(hd), np.sin(hd)), -1)  # (H+1, 2)
+        xy.append(prediction.poses[:, m, None, :2] + cov.offsets_m[None, :, None] * e[:, None, :])
+        rr.append(np.full(len(cov.offsets_m), cov.radius_m))
+        del j
+    obs_xy = np.concatenate(xy, 1) if xy else np.zeros((h + 1, 0, 2))
+    obs_r = np.concatenate(rr) if rr else np.zeros(0)
+    veh = bool(scene.is_vehicle[i])
+    if veh:
+        x0 = np.array([*scene.pos_m[i], scene.heading_rad[i], scene.speed_mps[i]])
+        route = (0.0, 0.0, 0.0)
+    else:
+        x0 = np.array([scene.s_m[i], scene.speed_mps[i]])
+        route = (*scene.entry_xy_m[i], scene.route_heading_rad[i])
+    return MPCProblem(
+        veh,
+        x0,
+        np.asarray(nominal, float),
+        obs_xy,
+        obs_r,
+        scene.half_extent_m[i],
+        route,
+        prediction,
+        scene.cfg,
+    )
+
+
+@dataclass(frozen=True)
+class StartRecord:
+    """One IPOPT run of a multi-start."""
+
+    name: str
+    status: str
+    """IPOPT's return status."""
+    feasible: bool
+    """Converged, and the exact-model re-check finds no violation above ``feasibility_tol``."""
+    objective: float
+    first_action: np.ndarray
+    solve_ms: float
+    iterations: int
+    max_violation: float
+
+
+@dataclass(frozen=True)
+class MPCResult:
+    """The NMPC's answer for one state (a record: actions, statuses, timing)."""
+
+    action: np.ndarray | None
+    """(2,) best feasible first action, normalised units (None if no start was feasible)."""
+    feasible: bool
+    objective: float
+    best_start: str
+    starts: tuple[StartRecord, ...]
+    spread: float
+    """Largest distance between the first actions of feasible starts (normalised units)."""
+    solve_ms: float
+    controls: np.ndarray | None
+    """(H, 2) the best solution's inputs."""
+    ego_poses: np.ndarray | None
+    """(H + 1, 3) the ego's poses under the best inputs (exact model)."""
+    fcl_clean: bool | None
+    """The best trajectory against the predicted obstacles under FCL (exact boxes, discrete and
+    swept); None without a feasible solution. False flags a disc-cover solution that FCL rejects."""
+    fcl_contacts: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def _rollout(p: MPCProblem, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact simulator model under ``controls`` (H, 2) normalised: poses (H+1, 3) and speeds (H+1,)."""
+    cfg = p.sim_cfg
+    dt = cfg.dt_s
+    h = len(controls)
+    poses = np.zeros((h + 1, 3))
+    speeds = np.zeros(h + 1)
+    if p.is_vehicle:
+        vc = cfg.vehicle
+        mid, half = 0.5 * (vc.accel_max_mps2 + vc.accel_min_mps2), 0.5 * (vc.accel_max_mps2 - vc.accel_min_mps2)
+        pos = torch.tensor(p.x0[:2], dtype=torch.float64)
+        hd = torch.tensor(p.x0[2], dtype=torch.float64)
+        v = torch.tensor(p.x0[3], dtype=torch.float64)
+        poses[0] = p.x0[:3]
+        speeds[0] = p.x0[3]
+        for k in range(h):
+            a = torch.tensor(mid + half * controls[k, 0], dtype=torch.float64)
+            d = torch.tensor(vc.steer_max_rad * controls[k, 1], dtype=torch.float64)
+            pos, hd, v = vehicle_step(pos, hd, v, a, d, vc.wheelbase_m, vc.speed_max_mps, dt)
+            poses[k + 1] = [*pos.tolist(), float(hd)]
+            speeds[k + 1] = float(v)
+    else:
+        rc = cfg.robot
+        ex, ey, hd = p.route
+        s = torch.tensor(p.x0[0], dtype=torch.float64)
+        v = torch.tensor(p.x0[1], dtype=torch.float64)
+        speeds[0] = p.x0[1]
+        poses[0] = [ex + p.x0[0] * math.cos(hd), ey + p.x0[0] * math.sin(hd), hd]
+        for k in range(h):
+            a = torch.tensor(controls[k, 0] * 0.5 * (rc.accel_max_mps2 - rc.accel_min_mps2), dtype=torch.float64)
+            s, v = path_step(s, v, a, rc.speed_max_mps, dt)
+            poses[k + 1] = [ex + float(s) * math.cos(hd), ey + float(s) * math.sin(hd), hd]
+            speeds[k + 1] = float(v)
+    return poses, speeds
+
+
+def _violation(p: MPCProblem, controls: np.ndarray, margin: float) -> tuple[float, np.ndarray]:
+    """Largest constraint violation of ``controls`` under the exact model, and the poses."""
+    poses, _ = _rollout(p, controls)
+    cov = disc_cover(p.half_extent_m)
+    e = np.stack((np.cos(poses[:, 2]), np.sin(poses[:, 2])), -1)
+    discs = poses[:, None, :2] + cov.offsets_m[None, :, None] * e[:, None, :]  # (H+1, n, 2)
+    worst = 0.0
+    if p.obstacles_r.size:
+        d2 = ((discs[1:, :, None, :] - p.obstacles_xy[1:, None, :, :]) ** 2).sum(-1)  # (H, n, M)
+        need = (cov.radius_m + p.obstacles_r[None, None, :] + margin) ** 2
+        worst = max(worst, float((need - d2).max()))
+    if p.is_vehicle:
+        edge = ROAD_EDGE_Y_M - cov.radius_m
+        worst = max(worst, float((np.abs(discs[1:, :, 1]) - edge).max()))
+    worst = max(worst, float(np.abs(controls).max() - 1.0))
+    return worst, poses
+
+
+class _Built:
+    """One NLP (CasADi SX expressions, IPOPT through ``nlpsol``), built once per class, horizon,
+    mode (first action fixed or free) and start kind (cold or warm IPOPT options)."""
+
+    def __init__(self, is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool):
+        self.is_vehicle, self.cfg, self.fixed_first, self.warm = is_vehicle, cfg, fixed_first, warm
+        h, m = cfg.horizon, cfg.max_obstacle_discs
+        dt = sim_cfg.dt_s
+        nu = 2 if is_vehicle else 1
+        nx = 4 if is_vehicle else 2
+        U = ca.SX.sym("U", nu, h)
+        X = ca.SX.sym("X", nx, h + 1)
+        p_x0, p_nom = ca.SX.sym("x0", nx), ca.SX.sym("nom", nu)
+        p_obs = ca.SX.sym("obs", 2, (h + 1) * m)
+        p_rsq = ca.SX.sym("rsq", 1, m)  # (r_ego + r_m + margin)^2 per obstacle disc
+        p_route, p_u0 = ca.SX.sym("route", 3), ca.SX.sym("u0", nu)
+        w = ACTION_WEIGHT[:nu]
+        dev = U[:, 0] - p_nom
+        obj = ca.sum1(w * dev**2)
+        for k in range(1, h):
+            obj += cfg.rho * ca.sumsqr(U[:, k] - U[:, k - 1])
+        g, lbg, ubg = [X[:, 0] - p_x0], [np.zeros(nx)], [np.zeros(nx)]
+        if is_vehicle:
+            vc = sim_cfg.vehicle
+            half = np.array([0.5 * vc.length_m, 0.5 * vc.width_m])
+            mid, hal = 0.5 * (vc.accel_max_mps2 + vc.accel_min_mps2), 0.5 * (vc.accel_max_mps2 - vc.accel_min_mps2)
+            l_r = 0.5 * vc.wheelbase_m
+            v_max = vc.speed_max_mps
+            for k in range(h):
+                x, y, psi, v = X[0, k], X[1, k], X[2, k], X[3, k]
+                a = mid + hal * U[0, k]
+                beta = ca.atan(0.5 * ca.tan(vc.steer_max_rad * U[1, k]))
+                v1 = v + a * dt
+                vm = 0.5 * (v + v1)
+                psi1 = psi + vm / l_r * ca.sin(beta) * dt
+                course = 0.5 * (psi + psi1) + beta
+                nxt = ca.vertcat(x + vm * dt * ca.cos(course), y + vm * dt * ca.sin(course), psi1, v1)
+                g.append(X[:, k + 1] - nxt)
+                lbg.append(np.zeros(nx))
+                ubg.append(np.zeros(nx))
+        else:
+            rc = sim_cfg.robot
+            half = np.array([0.5 * rc.length_m, 0.5 * rc.width_m])
+            hal = 0.5 * (rc.accel_max_mps2 - rc.accel_min_mps2)
+            v_max = rc.speed_max_mps
+            for k in range(h):
+                s_, v = X[0, k], X[1, k]
+                v1 = v + hal * U[0, k] * dt
+                g.append(X[:, k + 1] - ca.vertcat(s_ + 0.5 * (v + v1) * dt, v1))
+                lbg.append(np.zeros(nx))
+                ubg.append(np.zeros(nx))
+        cov = disc_cover(half)
+        self.cover = cov
+        edge = ROAD_EDGE_Y_M - cov.radius_m
+        for k in range(1, h + 1):
+            if is_vehicle:
+                cx, cy, psi = X[0, k], X[1, k], X[2, k]
+                centres = [(cx + o * ca.cos(psi), cy + o * ca.sin(psi)) for o in cov.offsets_m]
+            else:
+                ex, ey, hd = p_route[0], p_route[1], p_route[2]
+                centres = [(ex + (X[0, k] + o) * ca.cos(hd), ey + (X[0, k] + o) * ca.sin(hd)) for o in cov.offsets_m]
+            ob = p_obs[:, k * m : (k + 1) * m]
+            for cxd, cyd in centres:
+                g.append(((cxd - ob[0, :]) ** 2 + (cyd - ob[1, :]) ** 2 - p_rsq).T)
+                lbg.append(np.zeros(m))
+                ubg.append(np.full(m, np.inf))
+                if is_vehicle:
+                    g.append(cyd)
+                    lbg.append(np.array([-edge]))
+                    ubg.append(np.array([edge]))
+        if fixed_first:
+            g.append(U[:, 0] - p_u0)
+            lbg.append(np.zeros(nu))
+            ubg.append(np.zeros(nu))
+        # Bounds on the decision vector z = (vec U, vec X): inputs in [-1, 1], speeds in [0, v_max].
+        lbx = np.concatenate((-np.ones(nu * h), np.full(nx * (h + 1), -np.inf)))
+        ubx = np.concatenate((np.ones(nu * h), np.full(nx * (h + 1), np.inf)))
+        speed_idx = nu * h + np.arange(1, h + 1) * nx + (nx - 1)
+        lbx[speed_idx], ubx[speed_idx] = 0.0, v_max
+        self.lbx, self.ubx = lbx, ubx
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        z = ca.vertcat(ca.vec(U), ca.vec(X))
+        par = ca.vertcat(p_x0, p_nom, ca.vec(p_obs), ca.vec(p_rsq), p_route, p_u0)
+        opts = {"print_level": 0, "max_iter": cfg.max_iter, "tol": 1e-8, "acceptable_tol": 1e-6, "sb": "yes"}
+        if warm:
+            opts.update(
+                {
+                    "warm_start_init_point": "yes",
+                    "warm_start_bound_push": 1e-6,
+                    "warm_start_mult_bound_push": 1e-6,
+                    "mu_init": 1e-3,
+                }
+            )
+        nlp = {"x": z, "p": par, "f": obj, "g": ca.vertcat(*g)}
+        self.solver = ca.nlpsol("nmpc", "ipopt", nlp, {"print_time": False, "error_on_fail": False, "ipopt": opts})
+        self.nu, self.nx, self.m = nu, nx, m
+
+    def solve(self, p: MPCProblem, guess_u: np.ndarray, guess_x: np.ndarray, u0=None, lam=None):
+        m, h, nu, nx = self.m, self.cfg.horizon, self.nu, self.nx
+        n_obs = p.obstacles_r.size
+        if n_obs > m:
+            raise ValueError(f"{n_obs} obstacle discs; the NMPC was built for {m} (NMPCConfig.max_obstacle_discs)")
+        obs = np.full((h + 1, m, 2), 1e4)
+        obs[:, :n_obs] = p.obstacles_xy[: h + 1]
+        rsq = np.zeros(m)
+        rsq[:n_obs] = (self.cover.radius_m + p.obstacles_r + self.cfg.margin_m) ** 2
+        u0v = np.zeros(nu) if u0 is None else np.asarray(u0, float)[:nu]
+        par = np.concatenate(
+            (p.x0, p.nominal[:nu], obs.transpose(0, 1, 2).reshape(-1), rsq, np.asarray(p.route, float), u0v)
+        )
+        z0 = np.concatenate((guess_u[:, :nu].reshape(-1), guess_x.reshape(-1)))
+        kw = {"x0": z0, "p": par, "lbx": self.lbx, "ubx": self.ubx, "lbg": self.lbg, "ubg": self.ubg}
+        if lam is not None:
+            kw["lam_g0"], kw["lam_x0"] = lam
+        t0 = time.perf_counter()
+        sol = self.solver(**kw)
+        ms = 1e3 * (time.perf_counter() - t0)
+        stats = self.solver.stats()
+        z = np.asarray(sol["x"]).ravel()
+        u = z[: nu * h].reshape(h, nu)
+        controls = np.zeros((h, 2))
+        controls[:, :nu] = u
+        return {
+            "status": stats["return_status"],
+            "success": bool(stats["success"]),
+            "objective": float(sol["f"]),
+            "controls": controls,
+            "states": z[nu * h :].reshape(h + 1, nx),
+            "lam": (np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()),
+            "solve_ms": ms,
+            "iterations": int(stats["iter_count"]),
+        }
+
+
+@functools.lru_cache(maxsize=32)
+def _built(is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool) -> _Built:
+    return _Built(is_vehicle, cfg, sim_cfg, fixed_first, warm)
+
+
+def _states_of(p: MPCProblem, controls: np.ndarray) -> np.ndarray:
+    poses, speeds = _rollout(p, controls)
+    if p.is_vehicle:
+        return np.concatenate((poses, speeds[:, None]), -1)
+    ex, ey, hd = p.route
+    s = (poses[:, 0] - ex) * math.cos(hd) + (poses[:, 1] - ey) * math.sin(hd)
+    return np.stack((s, speeds), -1)
+
+
+def solve_start(
+    p: MPCProblem,
+    guess: np.ndarray,
+    cfg: NMPCConfig = NMPCConfig(),
+    name: str = "guess",
+    u0=None,
+    warm_from: dict | None = None,
+) -> tuple[StartRecord, dict]:
+    """One IPOPT run from holding ``guess`` (2,) over the horizon (or from ``warm_from``'s solution)."""
+    h = cfg.horizon
+    built = _built(p.is_vehicle, cfg, p.sim_cfg, u0 is not None, warm_from is not None)
+    if warm_from is not None:
+        gu = np.vstack((warm_from["controls"][1:], warm_from["controls"][-1:]))
+        lam = warm_from["lam"]
+    else:
+        gu = np.repeat(np.asarray(guess, float)[None], h, 0)
+        if u0 is not None:
+            gu[0] = u0
+        lam = None
+    gx = _states_of(p, np.clip(gu, -1, 1))
+    out = built.solve(p, gu, gx, u0=u0, lam=lam)
+    viol, _ = _violation(p, out["controls"], cfg.margin_m)
+    feasible = out["success"] and viol <= cfg.feasibility_tol
+    rec = StartRecord(
+        name,
+        out["status"],
+        feasible,
+        out["objective"],
+        out["controls"][0].copy(),
+        out["solve_ms"],
+        out["iterations"],
+        viol,
+    )
+    return rec, out
+
+
+def default_starts(p: MPCProblem, cfg: NMPCConfig, extra: dict[str, np.ndarray] | None = None) -> dict:
+    """Named initial guesses: hold nominal, full brake, the given ones (DMPS, CBF), and random ones."""
+    starts = {"nominal": np.asarray(p.nominal, float), "brake": np.array([-1.0, 0.0])}
+    if p.is_vehicle:
+        starts["brake"][1] = p.nominal[1]
+    starts.update(extra or {})
+    rng = np.random.default_rng(cfg.seed)
+    for k in range(cfg.random_starts):
+        r = rng.uniform(-1, 1, 2)
+        if not p.is_vehicle:
+            r[1] = 0.0
+        starts[f"random{k}"] = r
+    return starts
+
+
+def solve_multistart(
+    p: MPCProblem, cfg: NMPCConfig = NMPCConfig(), starts: dict | None = None, u0=None, fcl: bool = True
+) -> MPCResult:
+    """Every start, then the best feasible one, re-checked with FCL (module doc)."""
+    starts = starts if starts is not None else default_starts(p, cfg)
+    t0 = time.perf_counter()
+    recs, outs = [], []
+    for name, guess in starts.items():
+        rec, out = solve_start(p, np.clip(np.asarray(guess, float), -1, 1), cfg, name, u0=u0)
+        recs.append(rec)
+        outs.append(out)
+    total_ms = 1e3 * (time.perf_counter() - t0)
+    feas = [k for k, r in enumerate(recs) if r.feasible]
+    if not feas:
+        return MPCResult(None, False, math.inf, "", tuple(recs), 0.0, total_ms, None, None, None)
+    best = min(feas, key=lambda k: recs[k].objective)
+    firsts = np.array([recs[k].first_action for k in feas])
+    spread = float(np.max(np.linalg.norm(firsts[:, None] - firsts[None], axis=-1))) if len(feas) > 1 else 0.0
+    controls = outs[best]["controls"]
+    _, poses = _violation(p, controls, cfg.margin_m)
+    clean, n_contacts = fcl_recheck(p, poses) if fcl else (None, 0)
+    return MPCResult(
+        recs[best].first_action.copy(),
+        True,
+        recs[best].objective,
+        recs[best].name,
+        tuple(recs),
+        spread,
+        total_ms,
+        controls,
+        poses,
+        clean,
+        n_contacts,
+        {"best_out": outs[best]},
+    )
+
+
+def fcl_recheck(p: MPCProblem, ego_poses: np.ndarray) -> tuple[bool, int]:
+    """The ego's trajectory against the predicted obstacles with FCL on exact boxes."""
+    pred = p.prediction
+    h = len(ego_poses) - 1
+    others = pred.poses[: h + 1]
+    poses = np.concatenate((ego_poses[:, None], others), 1)
+    on = np.ones(poses.shape[:2], bool)
+    on[:, 1:] = np.abs(others[..., 0]) < 1e3  # agents parked far away are off the map
+    half = np.concatenate((np.asarray(p.half_extent_m)[None], pred.half_extent_m), 0)
+    contacts = check_trajectory(poses, on, half, swept=True, candidates=[(0, j) for j in range(1, poses.shape[1])])
+    return len(contacts) == 0, len(contacts)
+
+
+def safe_continuation(p: MPCProblem, u0, cfg: NMPCConfig = NMPCConfig(), fcl: bool = False) -> MPCResult:
+    """Does a safe continuation exist after taking ``u0`` first? (NMPC with u_0 fixed.)"""
+    u0 = np.asarray(u0, float)
+    brake = np.array([-1.0, u0[1] if p.is_vehicle else 0.0])
+    starts = {"hold": u0, "brake_after": brake, "nominal_after": np.asarray(p.nominal, float)}
+    return solve_multistart(p, cfg, starts, u0=u0, fcl=fcl)
