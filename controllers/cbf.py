@@ -69,7 +69,7 @@ class CBFConfig:
     max_slack: float = 0.05
     """A relaxed solution needing more slack than this (normalised units) is infeasible."""
     eps: float = 1e-5
-    """OSQP absolute and relative tolerances (solutions are polished; an unpolished one is re-solved at 1e-9)."""
+    """OSQP absolute and relative tolerances (solutions are polished; an unpolished one is re-solved at 1e-8)."""
 
     def __post_init__(self) -> None:
         for name in ("gamma1", "gamma2", "range_vehicle_m", "range_robot_m", "slack_quadratic", "slack_linear"):
@@ -262,6 +262,7 @@ class _Solver:
             max_iter=20000,
             polishing=True,
             warm_starting=True,
+            adaptive_rho_interval=25,  # a fixed interval: OSQP's default is timing-based, hence not reproducible
             verbose=False,
         )
 
@@ -278,27 +279,75 @@ class _Solver:
         lower[:m] = p.b
         return vals, lower
 
-    def solve(self, p: CBFProblem, slack_free: bool):
+    def solve(self, p: CBFProblem, slack_free: bool, slack_value: float = 0.0):
         vals, lower = self.load(p)
         n = self.n_con
         lower[n : n + 2] = p.u_lo
         upper = np.full(n + 3, np.inf)
         upper[n : n + 2] = p.u_hi
-        lower[n + 2] = 0.0
-        upper[n + 2] = np.inf if slack_free else 0.0
+        lower[n + 2] = 0.0 if slack_free else slack_value
+        upper[n + 2] = np.inf if slack_free else slack_value
         w = ACTION_WEIGHT
         q = np.array([-2 * w[0] * p.nominal[0], -2 * w[1] * p.nominal[1], self.cfg.slack_linear])
         self.prob.update(q=q, l=lower, u=upper, Ax=vals)
-        res = self.prob.solve()
+        self.last = (vals, lower, upper, q)
+        res = self.prob.solve(raise_error=False)
         self.n_solves += 1
         if not (_status_ok(res) and res.info.status_polish == 1) and not _status_infeasible(res):
-            # Not polished, or out of iterations: once more from a cold start at tight tolerances.
+            # Not polished, or out of iterations: once more from a cold start at tighter tolerances.
             self.prob.warm_start(x=np.zeros(3), y=np.zeros(self.n_con + 3))
-            self.prob.update_settings(eps_abs=1e-9, eps_rel=1e-9, max_iter=100000)
-            res = self.prob.solve()
+            self.prob.update_settings(eps_abs=1e-8, eps_rel=1e-8, max_iter=50000)
+            res = self.prob.solve(raise_error=False)
             self.prob.update_settings(eps_abs=self.cfg.eps, eps_rel=self.cfg.eps, max_iter=20000)
             self.n_retries += 1
         return res
+
+    def refine(self, x: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Exact solution on the active set guessed from an ADMM iterate ``x`` (our own polish).
+
+        Solves the KKT system of the rows that are tight at ``x`` and keeps the result only if it is
+        feasible, stationary and its multipliers have the right signs (then it is the optimum, and
+        the flag is True); otherwise returns ``x`` unchanged and False.
+        """
+        vals, lower, upper, q = self.last
+        n = self.n_con
+        a = np.zeros((n + 3, 3))
+        a[:n] = vals.reshape(3, n + 1)[:, :n].T
+        a[n:] = np.eye(3)
+        ax = a @ x
+        p = self.P.toarray()
+        for rel in (1e-6, 1e-5, 1e-4, 1e-3):  # guesses of the active set, tightest first
+            tol = rel * (1.0 + np.abs(ax))
+            at_lo = np.isfinite(lower) & (ax - lower <= tol)
+            at_hi = np.isfinite(upper) & (upper - ax <= tol) & ~at_lo
+            act = np.nonzero(at_lo | at_hi)[0]
+            # The guess itself, then (degenerate vertices) the guess less one row.
+            for drop in [None, *range(len(act))] if len(act) <= 8 else [None]:
+                sub = act if drop is None else np.delete(act, drop)
+                xr = self._kkt(p, q, a, lower, upper, sub, at_lo, at_hi)
+                if xr is not None:
+                    return xr, True
+        return x, False
+
+    @staticmethod
+    def _kkt(p, q, a, lower, upper, act, at_lo, at_hi):
+        """The equality-constrained QP on rows ``act``, if its solution is the optimum (else None)."""
+        rhs = np.where(at_lo, lower, upper)[act]
+        k = len(act)
+        kkt = np.zeros((3 + k, 3 + k))
+        kkt[:3, :3] = p
+        kkt[:3, 3:] = a[act].T
+        kkt[3:, :3] = a[act]
+        sol, *_ = np.linalg.lstsq(kkt, np.concatenate((-q, rhs)), rcond=1e-12)
+        xr, lam = sol[:3], sol[3:]
+        ar = a @ xr
+        feasible = np.all(ar >= lower - 1e-9) and np.all(ar <= upper + 1e-9)
+        # Stationarity P x + q + A^T lam = 0: a lower-active row needs lam <= 0, an upper-active
+        # one lam >= 0 (rows with equal bounds may take either sign).
+        eq = (upper - lower)[act] <= 1e-12
+        signs_ok = np.all(eq | (at_lo[act] & (lam <= 1e-9)) | (at_hi[act] & (lam >= -1e-9)))
+        stationary = np.abs(p @ xr + q + a[act].T @ lam).max() <= 1e-8
+        return xr if feasible and signs_ok and stationary else None
 
 
 def _status_ok(res) -> bool:
@@ -333,13 +382,22 @@ class CBFFilter:
         s = self.solver(slot)
         res = s.solve(p, slack_free=False)
         iters = res.info.iter
-        if _status_ok(res) and res.x is not None and np.all(np.isfinite(res.x)):
-            u, slack, status = res.x[:2].copy(), 0.0, "optimal"
+        x, ok = self._accept(s, res)
+        if ok:
+            u, slack, status = x[:2].copy(), 0.0, "optimal"
         else:
             res = s.solve(p, slack_free=True)
             iters += res.info.iter
-            if _status_ok(res) and np.all(np.isfinite(res.x)):
-                u, slack = res.x[:2].copy(), max(float(res.x[2]), 0.0)
+            x, ok = self._accept(s, res)
+            if ok:
+                u, slack = x[:2].copy(), max(float(x[2]), 0.0)
+                # The slack penalty dominates the objective here, which leaves u loose at ADMM
+                # tolerances; with s pinned at its optimum the u-part is well conditioned again.
+                res3 = s.solve(p, slack_free=False, slack_value=slack + 1e-10)
+                iters += res3.info.iter
+                x3, ok3 = self._accept(s, res3)
+                if ok3:
+                    u = x3[:2].copy()
                 status = "relaxed" if slack <= self.cfg.max_slack else "infeasible"
             else:
                 u, slack, status = p.nominal.copy(), math.inf, "solver_error"
@@ -364,6 +422,14 @@ class CBFFilter:
             n_rows=len(p.b),
         )
 
+    @staticmethod
+    def _accept(s: _Solver, res) -> tuple[np.ndarray, bool]:
+        """An OSQP answer we can use: solved, or out of iterations but exact after our KKT polish."""
+        if res.x is None or not np.all(np.isfinite(res.x)) or _status_infeasible(res):
+            return res.x, False
+        x, exact = s.refine(res.x)
+        return x, bool(_status_ok(res) or exact)
+
     def filter(self, scene: Scene, i: int, nominal: np.ndarray) -> CBFResult:
         """The filtered action of agent ``i`` of ``scene`` for a nominal action in normalised units."""
         return self.solve_problem(build_problem(scene, i, nominal, self.cfg), slot=i, scene=scene, i=i)
@@ -378,8 +444,17 @@ def _to_phys(u: np.ndarray, p: CBFProblem, scene: Scene | None, i: int) -> np.nd
     return np.array([mid + half * u[0], steer])
 
 
-def solve_cvxpy(p: CBFProblem, cfg: CBFConfig = CBFConfig(), solver: str = "CLARABEL") -> tuple[np.ndarray, float, str]:
-    """The same QP through cvxpy in one go (slack free from the start): (u, slack, status)."""
+_REFERENCE_SETTINGS = {
+    "HIGHS": {"verbose": False},
+    "CLARABEL": {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9, "max_iter": 500},
+}
+
+
+def solve_cvxpy(p: CBFProblem, cfg: CBFConfig = CBFConfig(), solver: str = "HIGHS") -> tuple[np.ndarray, float, str]:
+    """The same QP through cvxpy in one go (slack free from the start): (u, slack, status).
+
+    HiGHS is the default solver and Clarabel (interior point) the fallback. With the slack active
+    the u-part is re-solved with s fixed at its optimum (same minimiser, see the comment below)."""
     import cvxpy as cp
 
     # Components with equal bounds (a robot's unused steering) are constants, not variables: an
@@ -395,9 +470,31 @@ def solve_cvxpy(p: CBFProblem, cfg: CBFConfig = CBFConfig(), solver: str = "CLAR
     cons = [u_free >= p.u_lo[free], u_free <= p.u_hi[free]]
     if len(p.b):
         cons.append(p.A @ u + s >= p.b)
-    prob = cp.Problem(cp.Minimize(obj), cons)
-    if solver == "CLARABEL":
-        prob.solve(solver=solver, tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9, max_iter=500)
-    else:
-        prob.solve(solver=solver)
-    return sel @ np.asarray(u_free.value, dtype=float) + fixed, float(s.value), prob.status
+    status = _solve_reference(cp.Problem(cp.Minimize(obj), cons), solver)
+    if u_free.value is None:
+        return np.full(2, np.nan), math.nan, status
+    s_opt = max(float(s.value), 0.0)
+    if s_opt > 0.0 and len(p.b):
+        # When the slack is active its penalty dominates the objective, and a solver's relative
+        # tolerance then leaves u loose (by about 1e-4). The objective separates in u and s, so with
+        # s held at its optimum the u-part alone (well scaled) has the same unique minimiser.
+        stage2 = [u_free >= p.u_lo[free], u_free <= p.u_hi[free], p.A @ u + s_opt + 1e-10 >= p.b]
+        _solve_reference(cp.Problem(cp.Minimize(cp.sum(cp.multiply(w, cp.square(u - p.nominal)))), stage2), solver)
+    if u_free.value is None:
+        return np.full(2, np.nan), math.nan, status
+    return sel @ np.asarray(u_free.value, dtype=float) + fixed, s_opt, status
+
+
+def _solve_reference(prob, solver: str) -> str:
+    import cvxpy as cp
+
+    status = "not solved"
+    for name in dict.fromkeys((solver, "CLARABEL")):
+        try:
+            prob.solve(solver=name, **_REFERENCE_SETTINGS.get(name, {}))
+            status = prob.status
+        except cp.error.SolverError:
+            continue
+        if status in ("optimal", "optimal_inaccurate") and all(v.value is not None for v in prob.variables()):
+            break
+    return status

@@ -165,3 +165,32 @@ def replay_prediction(poses: np.ndarray, on_map: np.ndarray, t: int, agents, hor
     out[gone, 0] = 1e4
     out[gone, 1] = 1e4
     return Prediction(agents, out, np.asarray(half)[agents], "replay")
+
+
+def scene_from_agents(agents: list[dict], cfg: SimConfig) -> Scene:
+    """A hand-made Scene from per-agent dicts with ``kind`` (vehicle or robot), ``x``, ``y``,
+    ``heading``, ``speed`` and optionally ``steer`` (vehicles) and ``s`` (robots: arc length
+    already travelled; the corridor then starts ``s`` behind the pose). For tests and examples."""
+    n = len(agents)
+    veh = np.array([a["kind"] == "vehicle" for a in agents])
+    pos = np.array([[a["x"], a["y"]] for a in agents], float)
+    hd = np.array([a["heading"] for a in agents], float)
+    s = np.array([a.get("s", 0.0) for a in agents], float)
+    unit = np.stack((np.cos(hd), np.sin(hd)), -1)
+    v, r = cfg.vehicle, cfg.robot
+    half = [(v.length_m / 2, v.width_m / 2) if k else (r.length_m / 2, r.width_m / 2) for k in veh]
+    return Scene(
+        is_vehicle=veh,
+        active=np.ones(n, bool),
+        pos_m=pos,
+        heading_rad=hd,
+        speed_mps=np.array([a["speed"] for a in agents], float),
+        s_m=s,
+        steer_rad=np.array([a.get("steer", 0.0) for a in agents], float),
+        half_extent_m=np.array(half, float),
+        entry_xy_m=pos - s[:, None] * unit,
+        route_heading_rad=hd.copy(),
+        route_length_m=np.full(n, 100.0),
+        lane_y_m=pos[:, 1].copy(),
+        cfg=cfg,
+    )

@@ -23,7 +23,8 @@ Controller = Callable[[ScenarioBatch, SimState, torch.Tensor], torch.Tensor]
 def make_controller(name: str, cfg: SimConfig, checkpoint_dir: str | None = None) -> Controller:
     """Controllers known to the CLI by name.
 
-    ``scripted`` and ``zero`` need nothing; ``cbf`` is the scripted controller behind the CBF-QP; ``policy`` loads ``checkpoint_dir`` (default: the
+    ``scripted`` and ``zero`` need nothing; ``cbf`` is the scripted controller behind the CBF-QP;
+    ``policy`` loads ``checkpoint_dir`` (default: the
     shipped DMPS-MAPPO model); a variant name (``dmps``, ``vanilla``, ...) loads that variant's
     first shipped seed.
     """
