@@ -43,7 +43,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from controllers.scene import ACTION_WEIGHT, Scene, disc_cover
+from controllers.scene import ACTION_WEIGHT, Scene, accel_map, disc_cover
 from sim.map import ROAD_EDGE_Y_M
 
 
@@ -124,7 +124,7 @@ def _bounds(scene: Scene, i: int) -> tuple[np.ndarray, np.ndarray, float, float]
     """Input bounds in normalised units (speed bounds folded in) and the accel map a = mid + half u."""
     cfg = scene.cfg
     p = cfg.vehicle if scene.is_vehicle[i] else cfg.robot
-    mid, half = 0.5 * (p.accel_max_mps2 + p.accel_min_mps2), 0.5 * (p.accel_max_mps2 - p.accel_min_mps2)
+    mid, half = accel_map(p)
     v, dt = scene.speed_mps[i], cfg.dt_s
     a_lo = max(p.accel_min_mps2, -v / dt)
     a_hi = min(p.accel_max_mps2, (p.speed_max_mps - v) / dt)
@@ -136,7 +136,7 @@ def _bounds(scene: Scene, i: int) -> tuple[np.ndarray, np.ndarray, float, float]
 
 def _neighbour_discs(scene: Scene, nb: np.ndarray):
     """Disc centres, velocities (constant velocity) and radii of the neighbours' covers, stacked."""
-    vel = scene.velocity
+    vel = scene.velocity_mps
     cs, vs, rs, owner, kk = [], [], [], [], []
     for j in nb:
         cj = disc_cover(scene.half_extent_m[j])
@@ -439,7 +439,7 @@ def _to_phys(u: np.ndarray, p: CBFProblem, scene: Scene | None, i: int) -> np.nd
     if scene is None:
         return np.full(2, np.nan)
     par = scene.cfg.vehicle if p.is_vehicle else scene.cfg.robot
-    mid, half = 0.5 * (par.accel_max_mps2 + par.accel_min_mps2), 0.5 * (par.accel_max_mps2 - par.accel_min_mps2)
+    mid, half = accel_map(par)
     steer = u[1] * scene.cfg.vehicle.steer_max_rad if p.is_vehicle else 0.0
     return np.array([mid + half * u[0], steer])
 

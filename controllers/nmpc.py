@@ -30,7 +30,7 @@ import casadi as ca
 import numpy as np
 import torch
 
-from controllers.scene import ACTION_WEIGHT, Prediction, Scene, disc_cover
+from controllers.scene import ACTION_WEIGHT, Prediction, Scene, accel_map, disc_cover
 from sim.config import SimConfig
 from sim.dynamics import path_step, vehicle_step
 from sim.fcl_check import check_trajectory
@@ -91,13 +91,12 @@ def problem_from_scene(scene: Scene, i: int, nominal, prediction: Prediction) ->
     """The NMPC problem of agent ``i`` given the other agents' predicted poses."""
     h = prediction.poses.shape[0] - 1
     xy, rr = [], []
-    for m, j in enumerate(prediction.agents):
+    for m in range(len(prediction.agents)):
         cov = disc_cover(prediction.half_extent_m[m])
         hd = prediction.poses[:, m, 2]
         e = np.stack((np.cos(hd), np.sin(hd)), -1)  # (H+1, 2)
         xy.append(prediction.poses[:, m, None, :2] + cov.offsets_m[None, :, None] * e[:, None, :])
         rr.append(np.full(len(cov.offsets_m), cov.radius_m))
-        del j
     obs_xy = np.concatenate(xy, 1) if xy else np.zeros((h + 1, 0, 2))
     obs_r = np.concatenate(rr) if rr else np.zeros(0)
     veh = bool(scene.is_vehicle[i])
@@ -169,7 +168,7 @@ def _rollout(p: MPCProblem, controls: np.ndarray) -> tuple[np.ndarray, np.ndarra
     speeds = np.zeros(h + 1)
     if p.is_vehicle:
         vc = cfg.vehicle
-        mid, half = 0.5 * (vc.accel_max_mps2 + vc.accel_min_mps2), 0.5 * (vc.accel_max_mps2 - vc.accel_min_mps2)
+        mid, half = accel_map(vc)
         pos = torch.tensor(p.x0[:2], dtype=torch.float64)
         hd = torch.tensor(p.x0[2], dtype=torch.float64)
         v = torch.tensor(p.x0[3], dtype=torch.float64)
@@ -183,13 +182,14 @@ def _rollout(p: MPCProblem, controls: np.ndarray) -> tuple[np.ndarray, np.ndarra
             speeds[k + 1] = float(v)
     else:
         rc = cfg.robot
+        mid, half = accel_map(rc)
         ex, ey, hd = p.route
         s = torch.tensor(p.x0[0], dtype=torch.float64)
         v = torch.tensor(p.x0[1], dtype=torch.float64)
         speeds[0] = p.x0[1]
         poses[0] = [ex + p.x0[0] * math.cos(hd), ey + p.x0[0] * math.sin(hd), hd]
         for k in range(h):
-            a = torch.tensor(controls[k, 0] * 0.5 * (rc.accel_max_mps2 - rc.accel_min_mps2), dtype=torch.float64)
+            a = torch.tensor(mid + half * controls[k, 0], dtype=torch.float64)
             s, v = path_step(s, v, a, rc.speed_max_mps, dt)
             poses[k + 1] = [ex + float(s) * math.cos(hd), ey + float(s) * math.sin(hd), hd]
             speeds[k + 1] = float(v)
@@ -239,7 +239,7 @@ class _Built:
         if is_vehicle:
             vc = sim_cfg.vehicle
             half = np.array([0.5 * vc.length_m, 0.5 * vc.width_m])
-            mid, hal = 0.5 * (vc.accel_max_mps2 + vc.accel_min_mps2), 0.5 * (vc.accel_max_mps2 - vc.accel_min_mps2)
+            mid, hal = accel_map(vc)
             l_r = 0.5 * vc.wheelbase_m
             v_max = vc.speed_max_mps
             for k in range(h):
@@ -257,11 +257,11 @@ class _Built:
         else:
             rc = sim_cfg.robot
             half = np.array([0.5 * rc.length_m, 0.5 * rc.width_m])
-            hal = 0.5 * (rc.accel_max_mps2 - rc.accel_min_mps2)
+            mid, hal = accel_map(rc)
             v_max = rc.speed_max_mps
             for k in range(h):
                 s_, v = X[0, k], X[1, k]
-                v1 = v + hal * U[0, k] * dt
+                v1 = v + (mid + hal * U[0, k]) * dt
                 g.append(X[:, k + 1] - ca.vertcat(s_ + 0.5 * (v + v1) * dt, v1))
                 lbg.append(np.zeros(nx))
                 ubg.append(np.zeros(nx))

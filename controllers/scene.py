@@ -32,6 +32,11 @@ ACTION_WEIGHT = np.array([1.0, 1.0])
 Euclidean in normalised units, so the CBF-QP and the NMPC use W = I as well."""
 
 
+def accel_map(params) -> tuple[float, float]:
+    """(mid, half) of a class's acceleration bounds: a = mid + half * u for the normalised u."""
+    return 0.5 * (params.accel_max_mps2 + params.accel_min_mps2), 0.5 * (params.accel_max_mps2 - params.accel_min_mps2)
+
+
 @dataclass(frozen=True)
 class DiscCover:
     offsets_m: np.ndarray
@@ -81,9 +86,6 @@ class Scene:
         return len(self.is_vehicle)
 
     @functools.cached_property
-    def velocity(self) -> np.ndarray:
-        return self.velocity_mps()
-
     def velocity_mps(self) -> np.ndarray:
         """(N, 2) velocity vectors: vehicles along heading + slip angle, robots along the corridor."""
         beta = np.arctan(0.5 * np.tan(self.steer_rad))
@@ -145,7 +147,7 @@ def cv_prediction(scene: Scene, agents: np.ndarray, horizon: int) -> Prediction:
     """Constant-velocity poses of ``agents`` over ``horizon`` steps (module doc)."""
     agents = np.asarray(agents, dtype=int)
     dt = scene.cfg.dt_s
-    vel = scene.velocity_mps()[agents]  # (M, 2)
+    vel = scene.velocity_mps[agents]  # (M, 2)
     k = np.arange(horizon + 1)[:, None, None] * dt
     xy = scene.pos_m[agents][None] + k * vel[None]
     hd = np.broadcast_to(scene.heading_rad[agents][None, :, None], (horizon + 1, len(agents), 1))
