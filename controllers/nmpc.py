@@ -30,7 +30,7 @@ import casadi as ca
 import numpy as np
 import torch
 
-from controllers.scene import ACTION_WEIGHT, Prediction, Scene, accel_map, disc_cover
+from controllers.scene import ACTION_WEIGHT, Prediction, Scene, accel_map, cv_prediction, disc_cover
 from sim.config import SimConfig
 from sim.dynamics import path_step, vehicle_step
 from sim.fcl_check import check_trajectory
@@ -47,8 +47,9 @@ class NMPCConfig:
     """Weight of the input smoothness term."""
     margin_m: float = 0.05
     """Clearance added to the sum of disc radii, m."""
-    max_obstacle_discs: int = 24
-    """Obstacle discs the problem is built for; unused ones are parked far away."""
+    max_obstacle_discs: int = 48
+    """Most obstacle discs one NLP takes. NLPs are built for 4, 8, 16, ... discs (the smallest
+    that holds the problem's), unused ones parked far away."""
     feasibility_tol: float = 1e-5
     """Largest constraint violation (m^2 for discs, m for the road) of a solution called feasible."""
     max_iter: int = 300
@@ -117,6 +118,45 @@ def problem_from_scene(scene: Scene, i: int, nominal, prediction: Prediction) ->
         prediction,
         scene.cfg,
     )
+
+
+def relevant_agents(scene: Scene, i: int, prediction: Prediction, margin_m: float = 0.05) -> np.ndarray:
+    """The agents of ``prediction`` that agent ``i`` could touch within the horizon.
+
+    Agent i cannot move farther than ``v_max * t`` by time t, so an agent whose every disc stays
+    farther than that, plus both cover extents and the margin, from i's start at every predicted
+    step can be left out of the NLP without changing its solution. (Conservative: speed-capped
+    reach, no dynamics.)
+    """
+    cfg = scene.cfg
+    v_max = cfg.vehicle.speed_max_mps if scene.is_vehicle[i] else cfg.robot.speed_max_mps
+    own = disc_cover(scene.half_extent_m[i])
+    own_extent = float(np.max(np.abs(own.offsets_m))) + own.radius_m
+    h = prediction.poses.shape[0] - 1
+    reach = v_max * np.arange(h + 1) * cfg.dt_s + own_extent + margin_m  # (H + 1,)
+    keep = []
+    for m in range(len(prediction.agents)):
+        cov = disc_cover(prediction.half_extent_m[m])
+        extent = float(np.max(np.abs(cov.offsets_m))) + cov.radius_m
+        d = np.hypot(*(prediction.poses[:, m, :2] - scene.pos_m[i]).T)  # centre distance per step
+        if np.any(d <= reach + extent):
+            keep.append(m)
+    return np.asarray(keep, dtype=int)
+
+
+def problem_for(
+    scene: Scene, i: int, nominal, cfg: NMPCConfig = NMPCConfig(), prediction: Prediction | None = None
+) -> MPCProblem:
+    """Agent i's NMPC problem against every agent it could reach: constant-velocity predictions of
+    all other active agents unless ``prediction`` is given, pruned by ``relevant_agents``."""
+    if prediction is None:
+        others = np.array([j for j in np.nonzero(scene.active)[0] if j != i], dtype=int)
+        prediction = cv_prediction(scene, others, cfg.horizon)
+    keep = relevant_agents(scene, i, prediction, cfg.margin_m)
+    pruned = Prediction(
+        prediction.agents[keep], prediction.poses[:, keep], prediction.half_extent_m[keep], prediction.source
+    )
+    return problem_from_scene(scene, i, nominal, pruned)
 
 
 @dataclass(frozen=True)
@@ -218,9 +258,9 @@ class _Built:
     """One NLP (CasADi SX expressions, IPOPT through ``nlpsol``), built once per class, horizon,
     mode (first action fixed or free) and start kind (cold or warm IPOPT options)."""
 
-    def __init__(self, is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool):
+    def __init__(self, is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int):
         self.is_vehicle, self.cfg, self.fixed_first, self.warm = is_vehicle, cfg, fixed_first, warm
-        h, m = cfg.horizon, cfg.max_obstacle_discs
+        h = cfg.horizon
         dt = sim_cfg.dt_s
         nu = 2 if is_vehicle else 1
         nx = 4 if is_vehicle else 2
@@ -345,12 +385,25 @@ class _Built:
             "lam": (np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()),
             "solve_ms": ms,
             "iterations": int(stats["iter_count"]),
+            "m": m,
         }
 
 
-@functools.lru_cache(maxsize=32)
-def _built(is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool) -> _Built:
-    return _Built(is_vehicle, cfg, sim_cfg, fixed_first, warm)
+@functools.lru_cache(maxsize=64)
+def _built(is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int) -> _Built:
+    return _Built(is_vehicle, cfg, sim_cfg, fixed_first, warm, m)
+
+
+def disc_bucket(n_discs: int, cfg: NMPCConfig) -> int:
+    """The obstacle-disc count of the NLP that takes ``n_discs`` discs (module doc of _Built)."""
+    if n_discs > cfg.max_obstacle_discs:
+        raise ValueError(
+            f"{n_discs} obstacle discs; the NMPC takes at most {cfg.max_obstacle_discs} (NMPCConfig.max_obstacle_discs)"
+        )
+    m = 4
+    while m < n_discs:
+        m *= 2
+    return min(m, cfg.max_obstacle_discs)
 
 
 def _states_of(p: MPCProblem, controls: np.ndarray) -> np.ndarray:
@@ -372,10 +425,12 @@ def solve_start(
 ) -> tuple[StartRecord, dict]:
     """One IPOPT run from holding ``guess`` (2,) over the horizon (or from ``warm_from``'s solution)."""
     h = cfg.horizon
-    built = _built(p.is_vehicle, cfg, p.sim_cfg, u0 is not None, warm_from is not None)
+    m = disc_bucket(p.obstacles_r.size, cfg)
+    built = _built(p.is_vehicle, cfg, p.sim_cfg, u0 is not None, warm_from is not None, m)
     if warm_from is not None:
         gu = np.vstack((warm_from["controls"][1:], warm_from["controls"][-1:]))
-        lam = warm_from["lam"]
+        # Multipliers carry over only between NLPs of the same shape.
+        lam = warm_from["lam"] if warm_from.get("m") == m else None
     else:
         gu = np.repeat(np.asarray(guess, float)[None], h, 0)
         if u0 is not None:

@@ -11,6 +11,7 @@ Inputs pass through LayerNorm first.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -28,15 +29,31 @@ def mlp(inp: int, hidden: int, out: int, layers: int = 2) -> nn.Sequential:
 
 
 class GaussianActor(nn.Module):
-    """mu(o) and a state-independent log std, per class."""
+    """mu(o) and a state-independent log std, per class.
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 128, log_std_init: float = -0.5):
+    Args:
+        log_std_init: initial log std, one value for every component or one per component.
+        mean_init: initial mean (the output bias; the last layer's weights start near zero), one
+            per component; zeros by default.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: int = 128,
+        log_std_init: float | Sequence[float] = -0.5,
+        mean_init: Sequence[float] | None = None,
+    ):
         super().__init__()
         self.net = mlp(obs_dim, hidden, act_dim)
-        self.log_std = nn.Parameter(torch.full((act_dim,), log_std_init))
+        init = torch.as_tensor(log_std_init, dtype=torch.float32).expand(act_dim).clone()
+        self.log_std = nn.Parameter(init)
         with torch.no_grad():
             self.net[-1].weight.mul_(0.01)
             self.net[-1].bias.zero_()
+            if mean_init is not None:
+                self.net[-1].bias.copy_(torch.as_tensor(mean_init, dtype=torch.float32))
 
     def dist(self, obs: torch.Tensor) -> Normal:
         return Normal(self.net(obs), self.log_std.clamp(-5.0, 1.0).exp())

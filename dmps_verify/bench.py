@@ -184,3 +184,172 @@ def bench_dmps(shipped_latent: int = 64, shipped_hidden: int = 64, repeats: int 
                 out[f"{key}_autograd"] = rec
     out["settings"] = {"threads": torch.get_num_threads(), "torch": torch.__version__, "horizon": 10}
     return out
+
+
+def _safety_states(n_scenes: int, warmup_steps: int, steps: int):
+    """Consecutive states of ``n_scenes`` dense scenes under the scripted controller.
+
+    Yields (env, obs, nominal_norm) at each of ``steps`` steps after ``warmup_steps``; the
+    scripted action is the nominal one the safety layers filter.
+    """
+    from controllers.scripted import scripted_action
+    from sim.spaces import normalize_action
+
+    cfg = SimConfig()
+    env = IntersectionEnv(cfg)
+    obs = env.reset([generate("dense", 2000 + s) for s in range(n_scenes)])
+    for t in range(warmup_steps + steps):
+        phys = scripted_action(env.batch, env.state, cfg)
+        if t >= warmup_steps:
+            yield env, obs, normalize_action(phys, env.stepper.low, env.stepper.high).clamp(-1, 1)
+        obs = env.step(phys).obs
+
+
+def _dmps_model(obs_dim: int):
+    """The shipped DMPS model when there is one, else an untrained one of the shipped size (the
+    latency does not depend on the weights)."""
+    from controllers.dmps import DMPSConfig, DMPSModel
+    from dmps_verify.checkpoint import CheckpointError
+    from dmps_verify.policies import default_policy
+
+    try:
+        pol = default_policy()
+        if pol.agents.dmps_cfg.obs_dim == obs_dim:
+            return pol.agents.dmps, "shipped dmps checkpoint"
+    except CheckpointError:
+        pass
+    torch.manual_seed(0)
+    return DMPSModel(DMPSConfig(obs_dim=obs_dim)), "untrained model of the shipped size (no shipped checkpoint)"
+
+
+def bench_safety(
+    n_scenes: int = 2,
+    steps: int = 12,
+    nmpc_agents: int = 8,
+    cvxpy_cases: int = 150,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Per-decision latency of every safety layer on the same dense states, in one run.
+
+    - ``dmps``: one agent's correction (forward-mode dC/da through the H = 10 unroll);
+      ``dmps_scene`` corrects all 25 agents of a scene in one call.
+    - ``cbf_osqp``: building the QP and solving it with the per-agent OSQP instance, warm-started
+      from that agent's previous step (as in the closed-loop shield); ``cbf_osqp_solve`` is the
+      solve alone. ``cbf_cvxpy``: the same QPs through cvxpy (HiGHS).
+    - ``nmpc_*``: ``nmpc_agents`` agents (half vehicles, half robots, those with the nearest
+      neighbour) over the consecutive steps, obstacles at constant velocity. Cold: IPOPT from
+      holding the nominal action. Warm: from the previous step's solution and multipliers, shifted.
+      Multi-start: 6 starts (nominal, brake, DMPS, CBF, 2 random) plus the FCL re-check.
+    """
+    import numpy as np
+
+    from controllers.cbf import CBFFilter, build_problem, solve_cvxpy
+    from controllers.dmps import correct
+    from controllers.nmpc import NMPCConfig, default_starts, problem_for, solve_multistart, solve_start
+    from controllers.scene import scene_from_state
+
+    torch.set_num_threads(1)
+    say = progress or (lambda msg: None)
+    states = list(_safety_states(n_scenes, 60, steps))
+    env0, obs0, _ = states[0]
+    mask = (env0.stepper.high > env0.stepper.low).float()
+    model, model_source = _dmps_model(obs0.shape[-1])
+    lat: dict[str, list[float]] = {k: [] for k in ("dmps", "dmps_scene", "cbf_osqp", "cbf_osqp_solve", "cbf_cvxpy")}
+    filters = {b: CBFFilter() for b in range(n_scenes)}
+    problems, scenes = [], []
+    say("dmps and cbf")
+    for env, obs, nom in states:
+        for b in range(n_scenes):
+            scene = scene_from_state(env.batch, env.state, b, env.cfg)
+            scenes.append((scene, nom[b].double().numpy()))
+            t0 = time.perf_counter()
+            correct(model, obs[b : b + 1], nom[b : b + 1], mask)
+            lat["dmps_scene"].append(time.perf_counter() - t0)
+            for i in np.nonzero(scene.active)[0]:
+                i = int(i)
+                t0 = time.perf_counter()
+                correct(model, obs[b : b + 1, i : i + 1], nom[b : b + 1, i : i + 1], mask[i : i + 1])
+                lat["dmps"].append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                r = filters[b].filter(scene, i, nom[b, i].double().numpy())
+                lat["cbf_osqp"].append(time.perf_counter() - t0)
+                lat["cbf_osqp_solve"].append(r.solve_ms * 1e-3)
+                if len(problems) < cvxpy_cases:
+                    problems.append(build_problem(scene, i, nom[b, i].double().numpy()))
+    say("cbf through cvxpy")
+    solve_cvxpy(problems[0])  # first call imports and compiles the canonicalisation
+    for p in problems:
+        t0 = time.perf_counter()
+        solve_cvxpy(p)
+        lat["cbf_cvxpy"].append(time.perf_counter() - t0)
+
+    # NMPC agents: those with the nearest neighbour at the first state, half of each class.
+    first = scenes[:n_scenes]
+    cands = []
+    for b, (scene, _) in enumerate(first):
+        for i in np.nonzero(scene.active)[0]:
+            d = np.hypot(*(scene.pos_m[scene.active] - scene.pos_m[i]).T)
+            d = np.sort(d)[1] if d.size > 1 else np.inf
+            cands.append((d, b, int(i), bool(scene.is_vehicle[i])))
+    cands.sort()
+    chosen = [c for c in cands if c[3]][: nmpc_agents // 2] + [c for c in cands if not c[3]][: nmpc_agents // 2]
+    extra: dict = {"nmpc_iterations": {}, "nmpc_feasible_share": {}}
+    for key, horizon in (("h10", 10), ("h30", 30)):
+        cfg = NMPCConfig(horizon=horizon)
+        cold, warm, iters_c, iters_w, feas = [], [], [], [], []
+        for _, b, i, _veh in chosen:
+            say(f"nmpc H={horizon} agent {b}/{i}")
+            prev = None
+            for k in range(len(states)):
+                scene, nom = scenes[k * n_scenes + b]
+                if not scene.active[i]:
+                    break
+                p = problem_for(scene, i, nom[i], cfg)
+                if horizon == 10:
+                    rec, _ = solve_start(p, p.nominal, cfg, "nominal")
+                    cold.append(rec.solve_ms * 1e-3)
+                    iters_c.append(rec.iterations)
+                if prev is not None and prev[0].feasible:
+                    rec, out = solve_start(p, p.nominal, cfg, "warm", warm_from=prev[1])
+                    warm.append(rec.solve_ms * 1e-3)
+                    iters_w.append(rec.iterations)
+                else:
+                    rec, out = solve_start(p, p.nominal, cfg, "nominal")
+                feas.append(rec.feasible)
+                prev = (rec, out)
+        if cold:
+            lat[f"nmpc_{key}_cold"] = cold
+            extra["nmpc_iterations"][f"{key}_cold_median"] = float(np.median(iters_c))
+        lat[f"nmpc_{key}_warm"] = warm
+        extra["nmpc_iterations"][f"{key}_warm_median"] = float(np.median(iters_w)) if iters_w else None
+        extra["nmpc_feasible_share"][key] = float(np.mean(feas)) if feas else None
+    say("nmpc multi-start")
+    cfg = NMPCConfig(horizon=10)
+    multi = []
+    for _, b, i, _veh in chosen:
+        for k in range(0, len(states), 3):
+            scene, nom = scenes[k * n_scenes + b]
+            if not scene.active[i]:
+                break
+            p = problem_for(scene, i, nom[i], cfg)
+            cbf_a = CBFFilter().filter(scene, i, nom[i]).action
+            obs_k, nom_k = states[k][1], states[k][2]
+            d_a = correct(model, obs_k[b : b + 1, i : i + 1], nom_k[b : b + 1, i : i + 1], mask[i : i + 1])
+            starts = default_starts(p, cfg, {"dmps": d_a.corrected[0, 0].double().numpy(), "cbf": cbf_a})
+            t0 = time.perf_counter()
+            solve_multistart(p, cfg, starts)
+            multi.append(time.perf_counter() - t0)
+    lat["nmpc_multistart"] = multi
+    out = {k: _percentiles(v) for k, v in lat.items() if v}
+    out["settings"] = {
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "states": f"{n_scenes} dense scenes (seeds 2000..), {steps} consecutive steps from t = 6 s, scripted nominal",
+        "dmps_model": model_source,
+        "nmpc_agents": [
+            {"scene": b, "agent": i, "vehicle": v, "nearest_m": round(float(d), 2)} for d, b, i, v in chosen
+        ],
+        **extra,
+    }
+    return out

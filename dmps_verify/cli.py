@@ -116,6 +116,8 @@ def cmd_layout(args) -> int:
 def cmd_bench(args) -> int:
     if args.target == "dmps":
         return _bench_dmps(args)
+    if args.target == "safety":
+        return _bench_safety(args)
     from dmps_verify.bench import bench_sim
 
     sizes = tuple(int(x) for x in args.batch_sizes.split(","))
@@ -246,6 +248,32 @@ def _bench_dmps(args) -> int:
     return 0
 
 
+SAFETY_TARGETS_MS = {"cbf_osqp": 0.1, "nmpc_h10_warm": 20.0}
+"""Issue 4's p50 targets, ms."""
+
+
+def _bench_safety(args) -> int:
+    from dmps_verify.bench import bench_safety
+
+    say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
+    res = bench_safety(n_scenes=args.scenes, steps=args.steps, nmpc_agents=args.nmpc_agents, progress=say)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    table = Table(title="bench safety: latency per decision, ms (one agent unless named)")
+    for col in ("layer", "n", "p50", "p90", "p99", "target p50"):
+        table.add_column(col)
+    for key, rec in res.items():
+        if key == "settings":
+            continue
+        target = SAFETY_TARGETS_MS.get(key)
+        mark = "" if target is None else f"<= {target:g} ({'met' if rec['p50_ms'] <= target else 'NOT met'})"
+        table.add_row(key, str(rec["n"]), f"{rec['p50_ms']:.3f}", f"{rec['p90_ms']:.3f}", f"{rec['p99_ms']:.3f}", mark)
+    console.print(table)
+    console.print(json.dumps(res["settings"], indent=1))
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from controllers.variants import VARIANTS
     from dmps_verify.evaluate import evaluate, write_plots, write_tables
@@ -331,12 +359,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="docs/layout.png")
     s.set_defaults(func=cmd_layout)
 
-    s = sub.add_parser("bench", help="benchmarks (sim, dmps)")
-    s.add_argument("target", choices=("sim", "dmps"))
+    s = sub.add_parser("bench", help="benchmarks (sim, dmps, safety)")
+    s.add_argument("target", choices=("sim", "dmps", "safety"))
+    s.add_argument("--scenes", type=int, default=2, help="bench safety: dense scenes")
+    s.add_argument("--nmpc-agents", type=int, default=8, help="bench safety: agents the NMPC is timed on")
     s.add_argument("--shipped-latent", type=int, default=64, help="bench dmps: the shipped latent (and hidden) size")
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--batch-sizes", default="1,64,256")
-    s.add_argument("--steps", type=int, default=20)
+    s.add_argument("--steps", type=int, default=20, help="timed steps (bench safety: consecutive states)")
     s.add_argument("--repeats", type=int, default=3)
     s.add_argument("--no-compile", action="store_true", help="eager PyTorch only")
     s.add_argument("--no-peer", action="store_true", help="skip VMAS")

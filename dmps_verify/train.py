@@ -66,8 +66,16 @@ class TrainArgs:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     hidden: int = 128
-    log_std_init: float = -0.5
-    """Initial log standard deviation of the Gaussian actors, normalised action units."""
+    log_std_init: float = -1.2
+    """Initial log standard deviation of the Gaussian actors' acceleration, normalised units."""
+    steer_log_std_init: float = -2.0
+    """Initial log std of the vehicles' steering. Steering noise is integrated twice (heading, then
+    position), so at speed a wide steering distribution drives vehicles off the road and teaches
+    them to crawl; it starts narrower than the acceleration's."""
+    bound_coef: float = 0.1
+    """Weight of the penalty on Gaussian means outside [-1, 1], ``relu(|mu| - 1)^2``. Samples are
+    clipped to the bounds, so a mean far outside them stops exploring (every sample executes the
+    same bound); the penalty keeps the means near the box."""
     lidar_beams: int = 32
     dmps_latent: int = 64
     """Latent size of the shipped DMPS model (the paper's 256 is ``--dmps-latent 256``)."""
@@ -108,7 +116,10 @@ class TrainArgs:
 class Agents(nn.Module):
     """Everything trained: per-class actors and critics, value norms, and the DMPS model."""
 
-    def __init__(self, args: TrainArgs, obs_dim: int, n_slots: int, discrete: bool, horizon: int):
+    def __init__(
+        self, args: TrainArgs, obs_dim: int, n_slots: int, discrete: bool, horizon: int, zero_accel_norm: float = 0.0
+    ):
+        """``zero_accel_norm``: a vehicle's zero acceleration in normalised units."""
         super().__init__()
         g = n_slots * N_PROPRIO
         self.discrete = discrete
@@ -116,7 +127,11 @@ class Agents(nn.Module):
             self.actor_v = CategoricalActor(obs_dim, len(vehicle_actions()), args.hidden)
             self.actor_r = CategoricalActor(obs_dim, len(robot_actions()), args.hidden)
         else:
-            self.actor_v = GaussianActor(obs_dim, 2, args.hidden, args.log_std_init)
+            # Start the vehicles coasting: the normalised action 0 is the middle of [-8, 4] m/s^2,
+            # a 2 m/s^2 brake, which would make "stand still" the policy every run starts from.
+            self.actor_v = GaussianActor(
+                obs_dim, 2, args.hidden, (args.log_std_init, args.steer_log_std_init), (zero_accel_norm, 0.0)
+            )
             self.actor_r = GaussianActor(obs_dim, 1, args.hidden, args.log_std_init)
         self.critic_v = Critic(obs_dim, g, args.hidden)
         self.critic_r = Critic(obs_dim, g, args.hidden)
@@ -167,7 +182,9 @@ class Trainer:
         self.env = IntersectionEnv(self.cfg, n_v, n_r, compile=args.compile)
         self.nv = n_v
         horizon = self.spec.horizon
-        self.agents = Agents(args, self.env.obs_dim, self.env.n_slots, self.spec.discrete, horizon)
+        low, high = self.env.stepper.low, self.env.stepper.high
+        zero_accel = float(normalize_action(torch.zeros(1, 2), low[0], high[0])[0, 0])
+        self.agents = Agents(args, self.env.obs_dim, self.env.n_slots, self.spec.discrete, horizon, zero_accel)
         policy_params = [p for n, p in self.agents.named_parameters() if not n.startswith("dmps.")]
         self.opt = torch.optim.Adam(policy_params, lr=args.lr, eps=1e-5)
         self.dmps_opt = torch.optim.Adam(self.agents.dmps.parameters(), lr=args.dmps_lr)
@@ -353,6 +370,9 @@ class Trainer:
                         dim = 2 if tag == "v" else 1
                         lp = dist.log_prob(g["act"][idx][:, :dim]).sum(-1)
                         ent = dist.entropy().sum(-1).mean()
+                        outside = torch.relu(dist.loc.abs() - 1.0).square().sum(-1).mean()
+                        loss = loss + args.bound_coef * outside
+                        stats[f"{tag}/mean_outside"] = float(outside.detach())
                     ratio = (lp - g["logp"][idx]).exp()
                     ad = g["adv"][idx]
                     pg = -torch.minimum(ratio * ad, ratio.clamp(1 - args.clip, 1 + args.clip) * ad).mean()
