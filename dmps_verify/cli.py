@@ -274,6 +274,100 @@ def _bench_safety(args) -> int:
     return 0
 
 
+def cmd_shield_check(args) -> int:
+    from rich.progress import Progress
+
+    from dmps_verify.shield_check import shield_report
+
+    with Progress(console=err_console, transient=True) as bar:
+        task = bar.add_task("closed-loop cases", total=args.cases)
+        res = shield_report(args.cases, args.steps, args.seed, progress=lambda n: bar.update(task, completed=n))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "shield_check.json").write_text(json.dumps(res, indent=1) + "\n")
+    table = Table(title=f"closed-loop shield check: {res['cases']} cases with a feasible start, {res['steps']} steps")
+    for col in ("shield", "overlap (discrete FCL)", "95% CI", "cases with swept contact"):
+        table.add_column(col)
+    for name in ("mpc", "cbf"):
+        o, w = res[f"{name}_overlap"], res[f"{name}_swept_contact_cases"]
+        table.add_row(
+            name,
+            f"{o['count']}/{o['of']} ({o['percent']:.1f}%)",
+            f"[{o['ci95'][0]:.1f}, {o['ci95'][1]:.1f}]",
+            f"{w['count']}/{w['of']}",
+        )
+    console.print(table)
+    console.print(f"wrote {out / 'shield_check.json'}")
+    return 0
+
+
+def _load_compare_policy(checkpoint_dir: str | None):
+    from dmps_verify.policies import default_policy, load_policy
+
+    if not checkpoint_dir:
+        return default_policy()
+    name = "final" if (Path(checkpoint_dir) / "final.json").exists() else "latest"
+    return load_policy(checkpoint_dir, name)
+
+
+def cmd_compare(args) -> int:
+    import numpy as np
+    from rich.progress import Progress
+
+    from controllers.variants import variant_spec
+    from dmps_verify import compare as cmp
+    from sim.scenario import DENSITIES, Scenario, generate
+
+    policy = _load_compare_policy(args.checkpoint)
+    if not variant_spec(policy.variant).uses_dmps_model:
+        raise UsageError(f"compare needs a DMPS policy; {args.checkpoint or 'the default'} is {policy.variant!r}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.episodes:
+        rows, summaries = [], []
+        with Progress(console=err_console, transient=True) as bar:
+            task = bar.add_task("critical states", total=args.max_states)
+            for e in range(args.episodes):
+                scen = generate(args.scenario if args.scenario in DENSITIES else "dense", args.seed + e)
+                rec = cmp.record_episode(scen, policy)
+                crit = cmp.critical_states(rec, policy)
+                quota = max(1, -(-args.max_states // args.episodes))
+                idx = np.linspace(0, len(crit) - 1, min(quota, len(crit))).astype(int) if crit else []
+                pick = [crit[k] for k in idx]
+                for t, i in pick:
+                    if len(rows) >= args.max_states:
+                        break
+                    rows.append(cmp.sweep_row(args.seed + e, cmp.compare_state(rec, policy, t, i)))
+                    bar.update(task, completed=len(rows))
+                summaries.append(len(crit))
+        summary = cmp.write_sweep(rows, out)
+        summary.update(
+            {"episodes": args.episodes, "critical_states_found": summaries, "checkpoint": str(args.checkpoint or "")}
+        )
+        (out / "sweep_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+        console.print_json(json.dumps(summary))
+        console.print(f"wrote {out / 'sweep.csv'}, {out / 'sweep_summary.png'}, {out / 'sweep_summary.json'}")
+        return 0
+    if args.agent is None or args.t is None:
+        raise UsageError("compare needs --agent and --t (or --episodes N for a sweep)")
+    scen = generate(args.scenario, args.seed) if args.scenario in DENSITIES else Scenario.load(args.scenario)
+    rec = cmp.record_episode(scen, policy)
+    step = int(round(args.t / rec.cfg.dt_s))
+    if not 0 <= step < len(rec.scenes):
+        raise UsageError(f"--t {args.t} is outside the episode (0 to {(len(rec.scenes) - 1) * rec.cfg.dt_s:.1f} s)")
+    try:
+        res = cmp.compare_state(rec, policy, step, args.agent)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    grid = cmp.safe_set_map(rec, step, args.agent, n=args.grid)
+    png = cmp.plot_safe_set(grid, res, out / "safe_set.png")
+    res["safe_set"] = {"grid": args.grid, "safe_share": float(grid["safe"].mean()), "png": png.name}
+    (out / "compare.json").write_text(json.dumps(res, indent=1) + "\n")
+    console.print_json(json.dumps({k: res[k] for k in ("actions", "safe", "divergence")}))
+    console.print(f"wrote {out / 'compare.json'} and {png}")
+    return 0
+
+
 def cmd_evaluate(args) -> int:
     from controllers.variants import VARIANTS
     from dmps_verify.evaluate import evaluate, write_plots, write_tables
@@ -358,6 +452,25 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("layout", help="plot the map with its conflict points")
     s.add_argument("--out", default="docs/layout.png")
     s.set_defaults(func=cmd_layout)
+
+    s = sub.add_parser("compare", help="DMPS against the CBF-QP and the MPC-optimal safe action")
+    s.add_argument("--scenario", default="dense", help="a scenario JSON file or a density (generated from --seed)")
+    s.add_argument("--agent", type=int, help="slot index of the agent (vehicles first)")
+    s.add_argument("--t", type=float, help="time of the state, s")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--checkpoint", help="a training output folder (default: the shipped DMPS-MAPPO)")
+    s.add_argument("--grid", type=int, default=21, help="safe-set map cells per axis")
+    s.add_argument("--episodes", type=int, help="sweep the critical states of N episodes instead")
+    s.add_argument("--max-states", type=int, default=60, help="sweep: states compared in all")
+    s.add_argument("--out", default="runs/compare")
+    s.set_defaults(func=cmd_compare)
+
+    s = sub.add_parser("shield-check", help="closed loop: MPC shield vs CBF-QP with exact predictions")
+    s.add_argument("--cases", type=int, default=200)
+    s.add_argument("--steps", type=int, default=15, help="steps per case (the NMPC horizon covers the run)")
+    s.add_argument("--seed", type=int, default=0, help="first case seed")
+    s.add_argument("--out", default="docs/results")
+    s.set_defaults(func=cmd_shield_check)
 
     s = sub.add_parser("bench", help="benchmarks (sim, dmps, safety)")
     s.add_argument("target", choices=("sim", "dmps", "safety"))

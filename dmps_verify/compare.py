@@ -1,0 +1,361 @@
+"""DMPS's one-step correction against the CBF-QP and the MPC-optimal safe action (DESIGN.md section 8).
+
+For one agent at one state of a recorded episode: the nominal action ``a_n`` (the policy's mean),
+the DMPS action ``a_d``, the CBF action ``a_c`` and the MPC action ``a*`` (multi-start NMPC, H = 10,
+the others on their recorded future: replayed ground truth), all in normalised units.
+
+Divergence measures: ``||a_d - a*||``, ``||a_c - a*||``, the correction ratio
+``||a_d - a_n|| / ||a* - a_n||``, the cosine between ``a_d - a_n`` and ``a* - a_n``, and the oracle
+step: the smallest alpha along DMPS's own direction (``clip(a_n - alpha dC/da)``) whose action has a
+safe continuation, against the alpha used. An action is safe when the NMPC with ``u_0`` fixed to it
+finds a feasible continuation.
+
+Classification of ``a_d``:
+- ``safe and close``: safe, and it corrects no more than the MPC (ratio <= 1) or lies within
+  ``CLOSE`` of ``a*``;
+- ``over-corrected``: safe, farther than ``CLOSE`` from ``a*`` and correcting more than it;
+- ``under-corrected``: not safe, and the correction points toward ``a*`` (cosine >= 0) or there
+  was none to make;
+- ``wrong direction``: not safe, and the correction points away from ``a*`` (cosine < 0).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from controllers.cbf import CBFFilter
+from controllers.dmps import correct
+from controllers.nmpc import (
+    NMPCConfig,
+    default_starts,
+    problem_from_scene,
+    relevant_agents,
+    safe_continuation,
+    solve_multistart,
+)
+from controllers.scene import Scene, replay_prediction, scene_from_state
+from sim.env import IntersectionEnv
+from sim.scenario import Scenario
+from sim.spaces import denormalize_action
+
+CLOSE = 0.1
+"""Normalised distance to ``a*`` under which a safe DMPS action counts as close."""
+
+
+@dataclass
+class Recording:
+    """One episode under a policy, with what the comparison needs at every step."""
+
+    scenes: list[Scene]
+    obs: list[torch.Tensor]
+    """(N, O) per step."""
+    nominal: list[torch.Tensor]
+    """(N, 2) normalised."""
+    poses: np.ndarray
+    """(T, N, 3)."""
+    on_map: np.ndarray
+    """(T, N)."""
+    low: torch.Tensor
+    high: torch.Tensor
+    cfg: object
+
+
+def record_episode(scenario: Scenario, policy) -> Recording:
+    """Runs one episode under ``policy`` (a ``LoadedPolicy``) and keeps every step."""
+    cfg = policy.cfg
+    env = IntersectionEnv(cfg, len(scenario.vehicles), len(scenario.robots))
+    obs = env.reset([scenario])
+    scenes, obs_l, nom_l, poses, status = [], [], [], [], []
+    while True:
+        st = env.state
+        scenes.append(scene_from_state(env.batch, st, 0, cfg))
+        obs_l.append(obs[0].clone())
+        nom_l.append(policy.nominal(obs)[0].clone())
+        poses.append(torch.cat((st.pos_m[0], st.heading_rad[0, :, None]), -1).numpy().copy())
+        status.append(st.status[0].numpy().copy())
+        if bool(env.done().all()):
+            break
+        obs = env.step(policy(env.batch, st, obs)).obs
+    status = np.array(status)
+    ended = np.isin(status, (2, 3, 4))
+    first_end = ended & ~np.vstack((np.zeros((1, ended.shape[1]), bool), ended[:-1]))
+    on_map = (status == 1) | first_end
+    return Recording(scenes, obs_l, nom_l, np.array(poses), on_map, env.stepper.low, env.stepper.high, cfg)
+
+
+def _unit_dist(a, b) -> float:
+    return float(np.linalg.norm(np.asarray(a) - np.asarray(b)))
+
+
+def _mpc_problem(rec: Recording, t: int, i: int, nominal: np.ndarray, cfg: NMPCConfig):
+    scene = rec.scenes[t]
+    others = np.array([j for j in np.nonzero(rec.on_map[t])[0] if j != i], dtype=int)
+    pred = replay_prediction(rec.poses, rec.on_map, t, others, cfg.horizon, scene.half_extent_m)
+    keep = relevant_agents(scene, i, pred, cfg.margin_m)
+    from controllers.scene import Prediction
+
+    pred = Prediction(pred.agents[keep], pred.poses[:, keep], pred.half_extent_m[keep], pred.source)
+    return problem_from_scene(scene, i, nominal, pred)
+
+
+def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPCConfig(), alpha_grid: int = 24) -> dict:
+    """Every action and divergence measure of DESIGN.md section 8 for agent i at step t."""
+    scene = rec.scenes[t]
+    if not scene.active[i]:
+        raise ValueError(f"agent {i} is not active at step {t} (t = {t * rec.cfg.dt_s:.1f} s)")
+    veh = bool(scene.is_vehicle[i])
+    mask = (rec.high[i] > rec.low[i]).to(rec.obs[t].dtype)
+    a_n_t = rec.nominal[t][i]
+    res = correct(policy.agents.dmps, rec.obs[t][i][None], a_n_t[None], mask)
+    a_n = a_n_t.double().numpy()
+    a_d = res.corrected[0].double().numpy()
+    grad = res.grad[0].double().numpy()
+    used_alpha = float(res.alpha)
+    cbf = CBFFilter().filter(scene, i, a_n)
+    a_c = cbf.action
+    p = _mpc_problem(rec, t, i, a_n, cfg)
+    mpc = solve_multistart(p, cfg, default_starts(p, cfg, {"dmps": a_d, "cbf": a_c}))
+    a_star = mpc.action if mpc.action is not None else np.full(2, np.nan)
+
+    def safe(u) -> bool:
+        return bool(safe_continuation(p, np.clip(u, -1, 1), cfg).feasible)
+
+    safe_flags = {"nominal": safe(a_n), "dmps": safe(a_d), "cbf": safe(a_c), "mpc": bool(mpc.feasible)}
+    # Oracle step along DMPS's own direction: the smallest alpha whose action is safe.
+    oracle = None
+    g_norm = float(np.linalg.norm(grad))
+    if safe_flags["nominal"]:
+        oracle = 0.0
+    elif g_norm > 1e-9:
+        alphas = np.linspace(0.0, 4.0 / g_norm, alpha_grid + 1)[1:]  # up to a normalised move of 4
+        prev = 0.0
+        for al in alphas:
+            if safe(np.clip(a_n - al * grad, -1, 1)):
+                lo, hi = prev, al
+                for _ in range(8):  # bisection between the last unsafe and the first safe alpha
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (lo, mid) if safe(np.clip(a_n - mid * grad, -1, 1)) else (mid, hi)
+                oracle = hi
+                break
+            prev = al
+    d_move, s_move = a_d - a_n, a_star - a_n
+    dn, sn = float(np.linalg.norm(d_move)), float(np.linalg.norm(s_move))
+    ratio = dn / sn if sn > 1e-9 else (0.0 if dn <= 1e-9 else math.inf)
+    cosine = float(d_move @ s_move / (dn * sn)) if dn > 1e-9 and sn > 1e-9 else None
+    dist_d = _unit_dist(a_d, a_star)
+    if safe_flags["dmps"]:
+        cls = "safe and close" if (ratio <= 1.0 or dist_d <= CLOSE) else "over-corrected"
+    else:
+        cls = "wrong direction" if (cosine is not None and cosine < 0) else "under-corrected"
+    low, high = rec.low[i], rec.high[i]
+
+    def phys(u):
+        if np.any(~np.isfinite(u)):
+            return [None, None]
+        return denormalize_action(torch.as_tensor(u, dtype=torch.float64), low.double(), high.double()).tolist()
+
+    return {
+        "t_s": t * rec.cfg.dt_s,
+        "step": t,
+        "agent": i,
+        "kind": "vehicle" if veh else "robot",
+        "actions": {"nominal": phys(a_n), "dmps": phys(a_d), "cbf": phys(a_c), "mpc": phys(a_star)},
+        "actions_normalised": {
+            "nominal": a_n.tolist(),
+            "dmps": a_d.tolist(),
+            "cbf": a_c.tolist(),
+            "mpc": a_star.tolist(),
+        },
+        "safe": safe_flags,
+        "divergence": {
+            "dmps_to_mpc": dist_d,
+            "cbf_to_mpc": _unit_dist(a_c, a_star),
+            "correction_ratio": ratio,
+            "cosine": cosine,
+            "oracle_alpha": oracle,
+            "alpha": used_alpha,
+            "classification": cls,
+        },
+        "dmps": {"cost": float(res.cost[0]), "grad": grad.tolist(), "step_costs": res.step_costs[0].tolist()},
+        "mpc": {
+            "status": "feasible" if mpc.feasible else "infeasible",
+            "best_start": mpc.best_start,
+            "starts": [
+                {"name": s.name, "status": s.status, "feasible": s.feasible, "objective": s.objective}
+                for s in mpc.starts
+            ],
+            "spread": mpc.spread,
+            "solve_ms": mpc.solve_ms,
+            "fcl_clean": mpc.fcl_clean,
+            "obstacles": int(len(p.prediction.agents)),
+            "prediction": p.prediction.source,
+        },
+        "cbf": {"status": cbf.status, "slack": cbf.slack, "solve_ms": cbf.solve_ms, "active": list(cbf.active)},
+    }
+
+
+def safe_set_map(rec: Recording, t: int, i: int, cfg: NMPCConfig = NMPCConfig(), n: int = 21) -> dict:
+    """Fixed-u0 NMPC verdict over a grid of first actions (n x n for vehicles, 2n - 1 for robots)."""
+    scene = rec.scenes[t]
+    veh = bool(scene.is_vehicle[i])
+    p = _mpc_problem(rec, t, i, rec.nominal[t][i].double().numpy(), cfg)
+    acc = np.linspace(-1, 1, n if veh else 2 * n - 1)
+    steer = np.linspace(-1, 1, n) if veh else np.zeros(1)
+    safe = np.zeros((len(steer), len(acc)), bool)
+    for r, d in enumerate(steer):
+        for c, a in enumerate(acc):
+            safe[r, c] = safe_continuation(p, np.array([a, d]), cfg).feasible
+    return {"accel": acc, "steer": steer, "safe": safe, "vehicle": veh}
+
+
+def plot_safe_set(grid: dict, result: dict, path: str | Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    acts = result["actions_normalised"]
+    marks = {"nominal": ("o", "black"), "dmps": ("*", "tab:red"), "cbf": ("s", "tab:blue"), "mpc": ("D", "tab:green")}
+    fig, ax = plt.subplots(figsize=(5.5, 4.8) if grid["vehicle"] else (6.5, 2.2))
+    if grid["vehicle"]:
+        ax.pcolormesh(grid["accel"], grid["steer"], grid["safe"], cmap="RdYlGn", vmin=0, vmax=1, shading="nearest")
+        for name, (m, col) in marks.items():
+            u = acts[name]
+            if u[0] is not None and np.all(np.isfinite(u)):
+                ax.plot(u[0], u[1], m, color=col, ms=11, mec="white", label=name)
+        ax.set_ylabel("steering (normalised)")
+    else:
+        ax.pcolormesh(grid["accel"], [0, 1], np.repeat(grid["safe"], 2, 0), cmap="RdYlGn", vmin=0, vmax=1)
+        for k, (name, (m, col)) in enumerate(marks.items()):
+            u = acts[name]
+            if np.all(np.isfinite(u)):
+                ax.plot(u[0], 0.2 + 0.2 * k, m, color=col, ms=11, mec="white", label=name)
+        ax.set_yticks([])
+    ax.set_xlabel("acceleration (normalised)")
+    d = result["divergence"]
+    ax.set_title(
+        f"agent {result['agent']} ({result['kind']}) at t = {result['t_s']:.1f} s: {d['classification']}\n"
+        f"green: a safe continuation exists (NMPC, u0 fixed)",
+        fontsize=9,
+    )
+    ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def critical_states(rec: Recording, policy, correction_min: float = 0.05, separation_m: float = 2.0) -> list:
+    """(t, i) where DMPS corrects by more than ``correction_min`` or i is within ``separation_m`` of another."""
+    out = []
+    for t, scene in enumerate(rec.scenes):
+        act = np.nonzero(scene.active)[0]
+        if act.size == 0:
+            continue
+        mask = (rec.high > rec.low).to(rec.obs[t].dtype)
+        res = correct(policy.agents.dmps, rec.obs[t][None], rec.nominal[t][None], mask)
+        moved = (res.corrected[0] - rec.nominal[t]).norm(dim=-1).numpy()
+        d = np.hypot(*(scene.pos_m[:, None] - scene.pos_m[None]).transpose(2, 0, 1))
+        d[~scene.active[None, :].repeat(len(d), 0)] = np.inf
+        np.fill_diagonal(d, np.inf)
+        for i in act:
+            if moved[i] > correction_min or d[i].min() < separation_m:
+                out.append((t, int(i)))
+    return out
+
+
+SWEEP_FIELDS = (
+    "episode",
+    "t_s",
+    "agent",
+    "kind",
+    "classification",
+    "dmps_to_mpc",
+    "cbf_to_mpc",
+    "correction_ratio",
+    "cosine",
+    "oracle_alpha",
+    "alpha",
+    "safe_nominal",
+    "safe_dmps",
+    "safe_cbf",
+    "safe_mpc",
+    "mpc_spread",
+    "mpc_solve_ms",
+    "cbf_status",
+)
+
+
+def sweep_row(episode: int, r: dict) -> dict:
+    d, s = r["divergence"], r["safe"]
+    return {
+        "episode": episode,
+        "t_s": round(r["t_s"], 2),
+        "agent": r["agent"],
+        "kind": r["kind"],
+        "classification": d["classification"],
+        "dmps_to_mpc": d["dmps_to_mpc"],
+        "cbf_to_mpc": d["cbf_to_mpc"],
+        "correction_ratio": d["correction_ratio"],
+        "cosine": d["cosine"],
+        "oracle_alpha": d["oracle_alpha"],
+        "alpha": d["alpha"],
+        "safe_nominal": s["nominal"],
+        "safe_dmps": s["dmps"],
+        "safe_cbf": s["cbf"],
+        "safe_mpc": s["mpc"],
+        "mpc_spread": r["mpc"]["spread"],
+        "mpc_solve_ms": r["mpc"]["solve_ms"],
+        "cbf_status": r["cbf"]["status"],
+    }
+
+
+def write_sweep(rows: list[dict], out: Path) -> dict:
+    """The sweep table (CSV), summary plots, and a summary dict."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "sweep.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=SWEEP_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    feas = [r for r in rows if r["safe_mpc"]]
+    classes = ("safe and close", "over-corrected", "under-corrected", "wrong direction")
+    counts = {c: sum(r["classification"] == c for r in feas) for c in classes}
+    dd = np.array([r["dmps_to_mpc"] for r in feas])
+    dc = np.array([r["cbf_to_mpc"] for r in feas])
+    summary = {
+        "states": len(rows),
+        "mpc_feasible": len(feas),
+        "classification": counts,
+        "median_dmps_to_mpc": float(np.median(dd)) if len(dd) else None,
+        "median_cbf_to_mpc": float(np.median(dc)) if len(dc) else None,
+        "dmps_safe_share": float(np.mean([r["safe_dmps"] for r in feas])) if feas else None,
+        "cbf_safe_share": float(np.mean([r["safe_cbf"] for r in feas])) if feas else None,
+        "nominal_safe_share": float(np.mean([r["safe_nominal"] for r in feas])) if feas else None,
+    }
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    if len(dd):
+        bins = np.linspace(0, max(dd.max(), dc.max(), 0.1), 25)
+        axes[0].hist(dd, bins=bins, alpha=0.6, label=r"$\|a_d - a^*\|$ (DMPS)")
+        axes[0].hist(dc, bins=bins, alpha=0.6, label=r"$\|a_c - a^*\|$ (CBF)")
+        axes[0].set_xlabel("distance to the MPC-optimal action (normalised)")
+        axes[0].legend(fontsize=8)
+    axes[1].bar(range(len(classes)), [counts[c] for c in classes], color=["tab:green", "tab:orange", "tab:red", "k"])
+    axes[1].set_xticks(range(len(classes)), classes, rotation=15, fontsize=8)
+    axes[1].set_ylabel("critical states")
+    fig.suptitle(f"DMPS vs MPC-optimal safe action on {len(feas)} critical states", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out / "sweep_summary.png", dpi=120)
+    plt.close(fig)
+    return summary
