@@ -293,13 +293,25 @@ class _Solver:
         self.last = (vals, lower, upper, q)
         res = self.prob.solve(raise_error=False)
         self.n_solves += 1
+        if res.info.status_val == osqp.SolverStatus.OSQP_MAX_ITER_REACHED:
+            # Slow ADMM convergence (typically from a cold start on the slack phase): go on from
+            # where it stopped rather than from scratch.
+            res = self.prob.solve(raise_error=False)
+            self.n_retries += 1
         if not (_status_ok(res) and res.info.status_polish == 1) and not _status_infeasible(res):
             # Not polished, or out of iterations: once more from a cold start at tighter tolerances.
+            first = res
             self.prob.warm_start(x=np.zeros(3), y=np.zeros(self.n_con + 3))
             self.prob.update_settings(eps_abs=1e-8, eps_rel=1e-8, max_iter=50000)
             res = self.prob.solve(raise_error=False)
             self.prob.update_settings(eps_abs=self.cfg.eps, eps_rel=self.cfg.eps, max_iter=20000)
             self.n_retries += 1
+            if _status_ok(first) and not _status_ok(res):
+                res = first  # the tighter retry did not converge: keep the first answer (refined later)
+        if _status_infeasible(res):
+            # An infeasibility certificate leaves the ADMM iterate diverged (~1e9); the next solve
+            # (the slack phase, or the next decision) must not warm-start from it.
+            self.prob.warm_start(x=np.zeros(3), y=np.zeros(self.n_con + 3))
         return res
 
     def refine(self, x: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -379,6 +391,11 @@ class CBFFilter:
 
     def solve_problem(self, p: CBFProblem, slot: int = 0, scene: Scene | None = None, i: int = 0) -> CBFResult:
         t0 = time.perf_counter()
+        # Exact shortcut: with W = I the box alone is solved by clipping the nominal action; when
+        # that point also meets every barrier and road row it is the QP's optimum (slack 0).
+        u_box = np.clip(p.nominal, p.u_lo, p.u_hi)
+        if not len(p.b) or bool(np.all(p.A @ u_box >= p.b)):
+            return self._result(p, u_box, 0.0, "optimal", 0, t0, scene, i)
         s = self.solver(slot)
         res = s.solve(p, slack_free=False)
         iters = res.info.iter
@@ -401,6 +418,9 @@ class CBFFilter:
                 status = "relaxed" if slack <= self.cfg.max_slack else "infeasible"
             else:
                 u, slack, status = p.nominal.copy(), math.inf, "solver_error"
+        return self._result(p, u, slack, status, iters, t0, scene, i)
+
+    def _result(self, p: CBFProblem, u, slack: float, status: str, iters: int, t0: float, scene, i: int) -> CBFResult:
         u = np.clip(u, p.u_lo, p.u_hi)
         solve_ms = 1e3 * (time.perf_counter() - t0)
         action = u.copy()

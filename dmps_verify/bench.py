@@ -235,7 +235,8 @@ def bench_safety(
       ``dmps_scene`` corrects all 25 agents of a scene in one call.
     - ``cbf_osqp``: building the QP and solving it with the per-agent OSQP instance, warm-started
       from that agent's previous step (as in the closed-loop shield); ``cbf_osqp_solve`` is the
-      solve alone. ``cbf_cvxpy``: the same QPs through cvxpy (HiGHS).
+      solve alone. Decisions whose box-clipped nominal action already meets every row skip OSQP
+      (exact; their share is ``settings.cbf_shortcut_share``). ``cbf_cvxpy``: the same QPs through cvxpy (HiGHS).
     - ``nmpc_*``: ``nmpc_agents`` agents (half vehicles, half robots, those with the nearest
       neighbour) over the consecutive steps, obstacles at constant velocity. Cold: IPOPT from
       holding the nominal action. Warm: from the previous step's solution and multipliers, shifted.
@@ -257,6 +258,7 @@ def bench_safety(
     lat: dict[str, list[float]] = {k: [] for k in ("dmps", "dmps_scene", "cbf_osqp", "cbf_osqp_solve", "cbf_cvxpy")}
     filters = {b: CBFFilter() for b in range(n_scenes)}
     problems, scenes = [], []
+    shortcut = 0
     say("dmps and cbf")
     for env, obs, nom in states:
         for b in range(n_scenes):
@@ -274,6 +276,7 @@ def bench_safety(
                 r = filters[b].filter(scene, i, nom[b, i].double().numpy())
                 lat["cbf_osqp"].append(time.perf_counter() - t0)
                 lat["cbf_osqp_solve"].append(r.solve_ms * 1e-3)
+                shortcut += r.iterations == 0
                 if len(problems) < cvxpy_cases:
                     problems.append(build_problem(scene, i, nom[b, i].double().numpy()))
     say("cbf through cvxpy")
@@ -347,6 +350,7 @@ def bench_safety(
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "states": f"{n_scenes} dense scenes (seeds 2000..), {steps} consecutive steps from t = 6 s, scripted nominal",
         "dmps_model": model_source,
+        "cbf_shortcut_share": shortcut / max(len(lat["cbf_osqp"]), 1),
         "nmpc_agents": [
             {"scene": b, "agent": i, "vehicle": v, "nearest_m": round(float(d), 2)} for d, b, i, v in chosen
         ],

@@ -6,7 +6,9 @@ Exit codes: 0 success, 2 invalid input (a malformed scenario or argument; nothin
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -252,11 +254,27 @@ SAFETY_TARGETS_MS = {"cbf_osqp": 0.1, "nmpc_h10_warm": 20.0}
 """Issue 4's p50 targets, ms."""
 
 
+@contextlib.contextmanager
+def _c_stdout_to_stderr():
+    """Sends what native libraries write to file descriptor 1 (HiGHS prints a banner) to stderr,
+    so that ``--json`` output stays one parseable object."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _bench_safety(args) -> int:
     from dmps_verify.bench import bench_safety
 
     say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
-    res = bench_safety(n_scenes=args.scenes, steps=args.steps, nmpc_agents=args.nmpc_agents, progress=say)
+    with _c_stdout_to_stderr():
+        res = bench_safety(n_scenes=args.scenes, steps=args.steps, nmpc_agents=args.nmpc_agents, progress=say)
     if args.json:
         print(json.dumps(res))
         return 0

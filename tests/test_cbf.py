@@ -70,11 +70,6 @@ def scenes(draw):
     return make_scene(agents), nominal
 
 
-@pytest.mark.xfail(
-    reason="open (issue 4): on near-degenerate infeasible states (steering with almost no effect at low "
-    "speed, slack active) OSQP's relaxed solution is still off by about 1.0e-4 in steering",
-    strict=False,
-)
 @settings(max_examples=500, deadline=None)
 @given(scenes())
 def test_osqp_matches_cvxpy(case):
@@ -92,11 +87,6 @@ def test_osqp_matches_cvxpy(case):
         assert np.all(r.action >= p.u_lo - 1e-9) and np.all(r.action <= p.u_hi + 1e-9)
 
 
-@pytest.mark.xfail(
-    reason="open (issue 4): a cold OSQP solve of the slack phase can end in solver_error (step 27 of this "
-    "sequence) where the warm-started one and cvxpy agree",
-    strict=False,
-)
 def test_warm_started_filter_matches_cold_solves():
     """The same OSQP instance, reused over a sequence of changing problems, gives cold-solve answers."""
     rng = np.random.default_rng(0)
