@@ -245,3 +245,21 @@ def dmps_losses(
     cons = cons / n_c.clamp_min(1.0)
     crit = crit / n_k.clamp_min(1.0)
     return {"consistency": cons, "critic": crit, "total": cons + crit}
+
+
+def held_action_loss(
+    model: DMPSModel, obs: torch.Tensor, held: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
+):
+    """Critic regression on counterfactual held actions (the quantity the correction differentiates).
+
+    Args:
+        obs: (S, O) observations; held: (S, K, A) actions held over the horizon.
+        target: (S, K, H) ground-truth cost at steps 1..H when the agent holds that action
+            (``held_action_costs``); valid: (S, K, H) entries that exist.
+    """
+    z = model.encoder(obs)[:, None].expand(-1, held.shape[1], -1)
+    err, n = 0.0, valid.float().sum().clamp_min(1.0)
+    for k in range(target.shape[-1]):
+        z = model.step(z, held)
+        err = err + ((model.critic(z)[..., 0] - target[..., k]).square() * valid[..., k].float()).sum()
+    return err / n

@@ -31,7 +31,7 @@ from controllers.action_mask import (
     robot_actions,
     vehicle_actions,
 )
-from controllers.dmps import DMPSConfig, DMPSModel, correct, dmps_losses
+from controllers.dmps import DMPSConfig, DMPSModel, correct, dmps_losses, held_action_loss
 from controllers.policy import CategoricalActor, Critic, GaussianActor, ValueNorm
 from controllers.variants import VARIANTS, sim_config_for, variant_spec
 from dmps_verify import checkpoint
@@ -90,6 +90,12 @@ class TrainArgs:
     """Agent sequences per iteration the latent model and critic are trained on."""
     dmps_passes: int = 1
     """Gradient steps of the latent model and critic per iteration."""
+    held_samples: int = 512
+    """Agent states per iteration whose held-action costs are simulated (DMPS variants; 0: off)."""
+    held_actions: int = 4
+    """Held actions per sampled state: the executed one and random ones, uniform on the box."""
+    held_coef: float = 1.0
+    """Weight of the held-action critic loss (``controllers.dmps.held_action_loss``)."""
     fixed_push: float = 0.5
     """dmps-no-grad: normalised braking added when C exceeds ``push_threshold``."""
     push_threshold: float = 0.3
@@ -169,6 +175,8 @@ class Rollout:
     masks_v: list
     masks_r: list
     corrected: list
+    snaps: list
+    """Per step (and once after the last): the physical state the held-action targets start from."""
 
 
 class Trainer:
@@ -196,6 +204,7 @@ class Trainer:
         self.history: list[dict] = []
         self.wall_s = 0.0
         self.episode_stats = {"agents": 0, "collided": 0, "finished": 0, "return_sum": 0.0}
+        self.episode_id = torch.zeros(args.num_envs, dtype=torch.long)
 
     # --- scenarios
     def _scenario(self):
@@ -254,9 +263,12 @@ class Trainer:
 
     # --- rollout
     def rollout(self) -> Rollout:
-        r = Rollout(*[[] for _ in range(13)])
+        r = Rollout(*[[] for _ in range(14)])
+        keep_snaps = self.spec.uses_dmps_model and self.args.held_samples > 0
         for _ in range(self.args.rollout_len):
             obs = self.obs
+            if keep_snaps:
+                r.snaps.append(self._snapshot())
             act, phys, exec_norm, logp, value, glob, masks, corrected = self.act(obs)
             res = self.env.step(phys)
             acted = res.acted
@@ -267,6 +279,7 @@ class Trainer:
             for i in done_envs:
                 self._log_episode(i)
                 next_obs = self.env.reset_at(i, self._scenario())
+                self.episode_id[i] += 1
                 valid_next[i] = False  # the slot holds a new agent now
                 self.ep_return[i] = 0.0
             for lst, v in zip(
@@ -283,7 +296,91 @@ class Trainer:
             self.obs = next_obs
             self.agent_steps += self.args.num_envs * self.env.n_slots
         self.last_obs = self.obs
+        if keep_snaps:
+            r.snaps.append(self._snapshot())
         return r
+
+    def _snapshot(self) -> dict:
+        st, b = self.env.state, self.env.batch
+        return {
+            "pos": st.pos_m.clone(),
+            "heading": st.heading_rad.clone(),
+            "speed": st.speed_mps.clone(),
+            "s": st.s_m.clone(),
+            "active": st.active.clone(),
+            "entry": b.entry_xy_m.clone(),
+            "route_heading": b.route_heading_rad.clone(),
+            "episode": self.episode_id.clone(),
+        }
+
+    @torch.no_grad()
+    def held_targets(self, r: Rollout):
+        """Ground-truth costs when a sampled agent holds an action over the horizon.
+
+        The agent moves under the simulator's own dynamics with the action held; every other agent
+        follows its recorded trajectory of this rollout (their reaction is left out). The cost at
+        each step is the simulator's safety cost (``sim.safety``) of the agent's box against the
+        others' boxes. Returns obs (S, O), held (S, K, 2), target (S, K, H), valid (S, K, H).
+        """
+        from sim.dynamics import path_pose, path_step, vehicle_step
+        from sim.geometry import signed_distance
+        from sim.reward import pair_weights
+
+        args, h = self.args, self.spec.horizon
+        snap = {k: torch.stack([sn[k] for sn in r.snaps]) for k in r.snaps[0]}  # (T+1, B, N, ...)
+        t_len = len(r.snaps) - 1
+        cand = torch.nonzero(snap["active"][:t_len])  # (M, 3): t, b, i
+        if len(cand) == 0:
+            return None
+        pick = cand[torch.randperm(len(cand), generator=self.gen)[: args.held_samples]]
+        t, b, i = pick[:, 0], pick[:, 1], pick[:, 2]
+        n_s, k_n = len(pick), args.held_actions
+        held = torch.rand(n_s, k_n, 2, generator=self.gen) * 2.0 - 1.0
+        held[:, 0] = torch.stack(r.exec_norm)[t, b, i]
+        veh = self.env.is_vehicle[i]  # (S,)
+        held[..., 1] = torch.where(veh[:, None], held[..., 1], 0.0)
+        phys = denormalize_action(held, self.low[i][:, None], self.high[i][:, None])  # (S, K, 2)
+        vc, rc = self.cfg.vehicle, self.cfg.robot
+        pos = snap["pos"][t, b, i][:, None].expand(-1, k_n, -1)
+        hd = snap["heading"][t, b, i][:, None].expand(-1, k_n)
+        v = snap["speed"][t, b, i][:, None].expand(-1, k_n)
+        s_arc = snap["s"][t, b, i][:, None].expand(-1, k_n)
+        entry, rhd = snap["entry"][t, b, i][:, None], snap["route_heading"][t, b, i][:, None]
+        half = self.env.batch.half_extent_m
+        w_all, d_all = pair_weights(self.env.is_vehicle, self.cfg.reward, pos.dtype)
+        w, d_safe = w_all[i], d_all[i]  # (S, N)
+        slots = torch.arange(self.env.n_slots)
+        target = torch.zeros(n_s, k_n, h)
+        valid = torch.zeros(n_s, k_n, h, dtype=torch.bool)
+        for k in range(1, h + 1):
+            pv, hv, vv = vehicle_step(
+                pos, hd, v, phys[..., 0], phys[..., 1], vc.wheelbase_m, vc.speed_max_mps, self.cfg.dt_s
+            )
+            sr, vr = path_step(s_arc, v, phys[..., 0], rc.speed_max_mps, self.cfg.dt_s)
+            pr = path_pose(entry, rhd, sr)
+            m = veh[:, None]
+            pos = torch.where(m[..., None], pv, pr)
+            hd = torch.where(m, hv, rhd.expand(-1, k_n))
+            v = torch.where(m, vv, vr)
+            s_arc = torch.where(m, s_arc, sr)
+            tk = (t + k).clamp_max(t_len)
+            ok_t = (t + k) <= t_len
+            same_ep = snap["episode"][tk, b] == snap["episode"][t, b]
+            others = snap["active"][tk, b] & (slots[None] != i[:, None])  # (S, N)
+            others = others & (ok_t & same_ep)[:, None]
+            sd = signed_distance(
+                pos[:, :, None],
+                hd[:, :, None],
+                half[i][:, None, None],
+                snap["pos"][tk, b][:, None],
+                snap["heading"][tk, b][:, None],
+                half[None, None],
+            )  # (S, K, N)
+            cost = torch.where(others[:, None], w[:, None] * torch.relu(1.0 - sd / d_safe[:, None]), 0.0)
+            target[..., k - 1] = cost.amax(-1)
+            valid[..., k - 1] = (ok_t & same_ep)[:, None].expand(-1, k_n)
+        obs = torch.stack(r.obs)[t, b, i]
+        return obs, held, target, valid
 
     def _log_episode(self, i: int):
         st = self.env.state
@@ -429,14 +526,22 @@ class Trainer:
         cols = cols[torch.randperm(len(cols), generator=self.gen)[: self.args.dmps_columns]]
         obs, acts, target, valid = obs[:, cols], acts[:, cols], target[:, cols], valid[:, cols]
         out = {}
+        held = self.held_targets(r) if r.snaps else None
         for _ in range(self.args.dmps_passes):
             losses = dmps_losses(self.agents.dmps, obs, acts, target, valid)
+            total = losses["total"]
+            if held is not None:
+                losses["held"] = held_action_loss(self.agents.dmps, *held)
+                total = total + self.args.held_coef * losses["held"]
             self.dmps_opt.zero_grad()
-            losses["total"].backward()
+            total.backward()
             nn.utils.clip_grad_norm_(self.agents.dmps.parameters(), 1.0)
             self.dmps_opt.step()
         out["dmps/consistency"] = float(losses["consistency"].detach())
         out["dmps/critic"] = float(losses["critic"].detach())
+        if "held" in losses:
+            out["dmps/held"] = float(losses["held"].detach())
+            out["dmps/held_target_mean"] = float(held[2][held[3]].mean())
         if r.corrected:
             acted = torch.stack(r.acted)
             out["dmps/corrected_share"] = float(torch.stack(r.corrected)[acted].float().mean())
