@@ -91,11 +91,23 @@ class CBFProblem:
     """(m, 2) unit-norm constraint rows (barriers, then road)."""
     b: np.ndarray
     """(m,) lower bounds: A u + s >= b."""
-    labels: tuple[str, ...]
-    """What each row is, e.g. ``agent 12 disc 0-0`` or ``road top disc 2``."""
+    row_meta: np.ndarray
+    """(m, 3) ints per row: the neighbour's slot (-1: top road edge, -2: bottom), the ego's disc,
+    the neighbour's disc (``labels`` spells them out)."""
     u_lo: np.ndarray
     u_hi: np.ndarray
     is_vehicle: bool
+
+    def label(self, k: int) -> str:
+        """What row k is, e.g. ``agent 12 disc 0-0`` or ``road top disc 2``."""
+        owner, e, o = (int(x) for x in self.row_meta[k])
+        if owner >= 0:
+            return f"agent {owner} disc {e}-{o}"
+        return f"road {'top' if owner == -1 else 'bottom'} disc {e}"
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return tuple(self.label(k) for k in range(len(self.b)))
 
 
 @dataclass(frozen=True)
@@ -135,21 +147,15 @@ def _bounds(scene: Scene, i: int) -> tuple[np.ndarray, np.ndarray, float, float]
 
 
 def _neighbour_discs(scene: Scene, nb: np.ndarray):
-    """Disc centres, velocities (constant velocity) and radii of the neighbours' covers, stacked."""
-    vel = scene.velocity_mps
-    cs, vs, rs, owner, kk = [], [], [], [], []
-    for j in nb:
-        cj = disc_cover(scene.half_extent_m[j])
-        e_j = np.array([math.cos(scene.heading_rad[j]), math.sin(scene.heading_rad[j])])
-        cs.append(scene.pos_m[j] + cj.offsets_m[:, None] * e_j)
-        vs.append(np.repeat(vel[j][None], len(cj.offsets_m), 0))
-        rs.append(np.full(len(cj.offsets_m), cj.radius_m))
-        owner.append(np.full(len(cj.offsets_m), j))
-        kk.append(np.arange(len(cj.offsets_m)))
-    if not cs:
-        z = np.zeros((0, 2))
-        return z, z, np.zeros(0), np.zeros(0, int), np.zeros(0, int)
-    return np.concatenate(cs), np.concatenate(vs), np.concatenate(rs), np.concatenate(owner), np.concatenate(kk)
+    """Disc centres, velocities (constant velocity) and radii of the neighbours' covers, stacked in
+    the order of ``nb``."""
+    d = scene.discs
+    rank = np.full(scene.n, -1)
+    rank[nb] = np.arange(len(nb))
+    r = rank[d["owner"]]
+    sel = np.nonzero(r >= 0)[0]
+    sel = sel[np.argsort(r[sel], kind="stable")]
+    return d["centre"][sel], d["velocity"][sel], d["radius"][sel], d["owner"][sel], d["index"][sel]
 
 
 def build_problem(scene: Scene, i: int, nominal: np.ndarray, cfg: CBFConfig = CBFConfig()) -> CBFProblem:
@@ -210,7 +216,7 @@ def build_problem(scene: Scene, i: int, nominal: np.ndarray, cfg: CBFConfig = CB
     if len(hs) > cfg.max_rows:
         keep = np.sort(np.argsort(hs, kind="stable")[: cfg.max_rows])
         a_mat, b_vec, pair_e, pair_m = a_mat[keep], b_vec[keep], pair_e[keep], pair_m[keep]
-    labels = [f"agent {int(owner[m])} disc {int(e)}-{int(o_k[m])}" for e, m in zip(pair_e, pair_m, strict=True)]
+    meta = np.stack((owner[pair_m], pair_e, o_k[pair_m]), -1) if len(pair_m) else np.zeros((0, 3), int)
     if veh:
         # top: h = edge - y, h' = -y', h'' = -y''; bottom: h = y + edge, h' = y', h'' = y''.
         edge = ROAD_EDGE_Y_M - cover.radius_m
@@ -222,13 +228,14 @@ def build_problem(scene: Scene, i: int, nominal: np.ndarray, cfg: CBFConfig = CB
         road_rhs = -sign * ky - (g1 + g2) * sign * yd - g1 * g2 * (edge + sign * y)
         a_mat = np.concatenate((a_mat, road_rows))
         b_vec = np.concatenate((b_vec, road_rhs))
-        labels += [f"road {'top' if sg < 0 else 'bottom'} disc {k // 2}" for k, sg in enumerate(sign)]
+        road_meta = np.stack((np.where(sign < 0, -1, -2), np.arange(len(sign)) // 2, np.zeros(len(sign), int)), -1)
+        meta = np.concatenate((meta, road_meta))
     norm = np.linalg.norm(a_mat, axis=1)
     tiny = norm < 1e-9
     # A row with no action dependence either holds or does not; keep it as a 0 >= b check.
     scale = np.where(tiny, 1.0, norm)
     a_mat, b_vec = a_mat / scale[:, None], b_vec / scale
-    return CBFProblem(nominal, a_mat, b_vec, tuple(labels), lo, hi, veh)
+    return CBFProblem(nominal, a_mat, b_vec, meta.astype(int), lo, hi, veh)
 
 
 @dataclass
@@ -428,7 +435,7 @@ class CBFFilter:
         if infeasible:
             action = np.array([p.u_lo[0], u[1]])  # full braking the model can realise, QP's steering
         resid = p.A @ u + min(slack, 1e9) - p.b if len(p.b) else np.zeros(0)
-        active = tuple(lbl for lbl, r in zip(p.labels, resid, strict=True) if abs(r) <= 1e-6)
+        active = tuple(p.label(k) for k in np.nonzero(np.abs(resid) <= 1e-6)[0])
         return CBFResult(
             action=action,
             action_phys=_to_phys(action, p, scene, i),

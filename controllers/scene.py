@@ -92,6 +92,28 @@ class Scene:
         course = np.where(self.is_vehicle, self.heading_rad + beta, self.route_heading_rad)
         return self.speed_mps[:, None] * np.stack((np.cos(course), np.sin(course)), -1)
 
+    @functools.cached_property
+    def discs(self) -> dict[str, np.ndarray]:
+        """Every agent's disc cover, stacked: ``centre`` (D, 2), ``velocity`` (D, 2) (the agent's own,
+        constant-velocity), ``radius`` (D,), ``owner`` (D,) slot and ``index`` (D,) disc number."""
+        cs, vs, rs, owner, kk = [], [], [], [], []
+        e = np.stack((np.cos(self.heading_rad), np.sin(self.heading_rad)), -1)
+        for j in range(self.n):
+            cj = disc_cover(self.half_extent_m[j])
+            nd = len(cj.offsets_m)
+            cs.append(self.pos_m[j] + cj.offsets_m[:, None] * e[j])
+            vs.append(np.broadcast_to(self.velocity_mps[j], (nd, 2)))
+            rs.append(np.full(nd, cj.radius_m))
+            owner.append(np.full(nd, j))
+            kk.append(np.arange(nd))
+        return {
+            "centre": np.concatenate(cs),
+            "velocity": np.concatenate(vs),
+            "radius": np.concatenate(rs),
+            "owner": np.concatenate(owner),
+            "index": np.concatenate(kk),
+        }
+
     def neighbours(self, i: int, range_m: float, k: int) -> np.ndarray:
         """Indices of up to ``k`` other active agents whose centres lie within ``range_m`` of agent i, nearest first."""
         d = np.hypot(*(self.pos_m - self.pos_m[i]).T)
