@@ -53,6 +53,8 @@ class NMPCConfig:
     feasibility_tol: float = 1e-5
     """Largest constraint violation (m^2 for discs, m for the road) of a solution called feasible."""
     max_iter: int = 300
+    midpoints: bool = True
+    """Also constrain the discs at the midpoint of every step (module doc of ``_Built``)."""
     random_starts: int = 2
     """Random initial guesses in addition to the named ones."""
     seed: int = 0
@@ -236,17 +238,26 @@ def _rollout(p: MPCProblem, controls: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return poses, speeds
 
 
-def _violation(p: MPCProblem, controls: np.ndarray, margin: float) -> tuple[float, np.ndarray]:
+def _violation(p: MPCProblem, controls: np.ndarray, margin: float, midpoints: bool = False) -> tuple[float, np.ndarray]:
     """Largest constraint violation of ``controls`` under the exact model, and the poses."""
     poses, _ = _rollout(p, controls)
     cov = disc_cover(p.half_extent_m)
-    e = np.stack((np.cos(poses[:, 2]), np.sin(poses[:, 2])), -1)
-    discs = poses[:, None, :2] + cov.offsets_m[None, :, None] * e[:, None, :]  # (H+1, n, 2)
+
+    def discs_of(pz):
+        e = np.stack((np.cos(pz[:, 2]), np.sin(pz[:, 2])), -1)
+        return pz[:, None, :2] + cov.offsets_m[None, :, None] * e[:, None, :]  # (K, n, 2)
+
+    discs = discs_of(poses)  # (H+1, n, 2)
     worst = 0.0
     if p.obstacles_r.size:
-        d2 = ((discs[1:, :, None, :] - p.obstacles_xy[1:, None, :, :]) ** 2).sum(-1)  # (H, n, M)
         need = (cov.radius_m + p.obstacles_r[None, None, :] + margin) ** 2
+        d2 = ((discs[1:, :, None, :] - p.obstacles_xy[1:, None, :, :]) ** 2).sum(-1)  # (H, n, M)
         worst = max(worst, float((need - d2).max()))
+        if midpoints:
+            mid_obs = 0.5 * (p.obstacles_xy[:-1] + p.obstacles_xy[1:])
+            mid = discs_of(0.5 * (poses[:-1] + poses[1:]))
+            d2m = ((mid[:, :, None, :] - mid_obs[: len(mid), None, :, :]) ** 2).sum(-1)
+            worst = max(worst, float((need - d2m).max()))
     if p.is_vehicle:
         edge = ROAD_EDGE_Y_M - cov.radius_m
         worst = max(worst, float((np.abs(discs[1:, :, 1]) - edge).max()))
@@ -308,15 +319,17 @@ class _Built:
         cov = disc_cover(half)
         self.cover = cov
         edge = ROAD_EDGE_Y_M - cov.radius_m
-        for k in range(1, h + 1):
+
+        def disc_centres(state):
             if is_vehicle:
-                cx, cy, psi = X[0, k], X[1, k], X[2, k]
-                centres = [(cx + o * ca.cos(psi), cy + o * ca.sin(psi)) for o in cov.offsets_m]
-            else:
-                ex, ey, hd = p_route[0], p_route[1], p_route[2]
-                centres = [(ex + (X[0, k] + o) * ca.cos(hd), ey + (X[0, k] + o) * ca.sin(hd)) for o in cov.offsets_m]
+                cx, cy, psi = state[0], state[1], state[2]
+                return [(cx + o * ca.cos(psi), cy + o * ca.sin(psi)) for o in cov.offsets_m]
+            ex, ey, hd = p_route[0], p_route[1], p_route[2]
+            return [(ex + (state[0] + o) * ca.cos(hd), ey + (state[0] + o) * ca.sin(hd)) for o in cov.offsets_m]
+
+        for k in range(1, h + 1):
             ob = p_obs[:, k * m : (k + 1) * m]
-            for cxd, cyd in centres:
+            for cxd, cyd in disc_centres(X[:, k]):
                 g.append(((cxd - ob[0, :]) ** 2 + (cyd - ob[1, :]) ** 2 - p_rsq).T)
                 lbg.append(np.zeros(m))
                 ubg.append(np.full(m, np.inf))
@@ -324,6 +337,15 @@ class _Built:
                     g.append(cyd)
                     lbg.append(np.array([-edge]))
                     ubg.append(np.array([edge]))
+        if cfg.midpoints:
+            # Between samples: both sides at the step's midpoint (states and obstacle centres
+            # averaged), so a fast pass between two clear samples is caught too.
+            for k in range(h):
+                ob = 0.5 * (p_obs[:, k * m : (k + 1) * m] + p_obs[:, (k + 1) * m : (k + 2) * m])
+                for cxd, cyd in disc_centres(0.5 * (X[:, k] + X[:, k + 1])):
+                    g.append(((cxd - ob[0, :]) ** 2 + (cyd - ob[1, :]) ** 2 - p_rsq).T)
+                    lbg.append(np.zeros(m))
+                    ubg.append(np.full(m, np.inf))
         if fixed_first:
             g.append(U[:, 0] - p_u0)
             lbg.append(np.zeros(nu))
@@ -438,7 +460,7 @@ def solve_start(
         lam = None
     gx = _states_of(p, np.clip(gu, -1, 1))
     out = built.solve(p, gu, gx, u0=u0, lam=lam)
-    viol, _ = _violation(p, out["controls"], cfg.margin_m)
+    viol, _ = _violation(p, out["controls"], cfg.margin_m, cfg.midpoints)
     feasible = out["success"] and viol <= cfg.feasibility_tol
     rec = StartRecord(
         name,
@@ -487,7 +509,7 @@ def solve_multistart(
     firsts = np.array([recs[k].first_action for k in feas])
     spread = float(np.max(np.linalg.norm(firsts[:, None] - firsts[None], axis=-1))) if len(feas) > 1 else 0.0
     controls = outs[best]["controls"]
-    _, poses = _violation(p, controls, cfg.margin_m)
+    _, poses = _violation(p, controls, cfg.margin_m, cfg.midpoints)
     clean, n_contacts = fcl_recheck(p, poses) if fcl else (None, 0)
     return MPCResult(
         recs[best].first_action.copy(),

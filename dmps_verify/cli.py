@@ -304,15 +304,17 @@ def cmd_shield_check(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "shield_check.json").write_text(json.dumps(res, indent=1) + "\n")
     table = Table(title=f"closed-loop shield check: {res['cases']} cases with a feasible start, {res['steps']} steps")
-    for col in ("shield", "overlap (discrete FCL)", "95% CI", "cases with swept contact"):
+    for col in ("shield", "overlap (discrete FCL)", "95% CI", "swept contact (FCL CCD or sampled)", "of which sampled"):
         table.add_column(col)
     for name in ("mpc", "cbf"):
         o, w = res[f"{name}_overlap"], res[f"{name}_swept_contact_cases"]
+        ws = res[f"{name}_swept_sampled_cases"]
         table.add_row(
             name,
             f"{o['count']}/{o['of']} ({o['percent']:.1f}%)",
             f"[{o['ci95'][0]:.1f}, {o['ci95'][1]:.1f}]",
             f"{w['count']}/{w['of']}",
+            f"{ws['count']}/{ws['of']}",
         )
     console.print(table)
     console.print(f"wrote {out / 'shield_check.json'}")

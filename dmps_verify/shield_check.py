@@ -159,6 +159,10 @@ def run_case(case: ClosedLoopCase, shield: str, cfg: SimConfig = SimConfig()) ->
         "overlap": bool(discrete),
         "first_overlap_step": min((c.step for c in discrete), default=None),
         "swept_contacts": sum(c.kind == "swept" for c in contacts),
+        # Confirmed by rotation-aware dense sampling of the motion (FCL's CCD here is translation
+        # only per sub-step, so on a turning vehicle it can report a contact the exact motion
+        # misses by millimetres).
+        "swept_contacts_sampled": sum(c.kind == "swept" and c.sampled for c in contacts),
         "ego": e["kind"],
     }
     if shield == "mpc":
@@ -197,6 +201,8 @@ def shield_report(n_cases: int = 200, steps: int = 15, first_seed: int = 0, prog
         "cbf_overlap": rate("cbf", "overlap"),
         "mpc_swept_contact_cases": rate("mpc", "swept_contacts"),
         "cbf_swept_contact_cases": rate("cbf", "swept_contacts"),
+        "mpc_swept_sampled_cases": rate("mpc", "swept_contacts_sampled"),
+        "cbf_swept_sampled_cases": rate("cbf", "swept_contacts_sampled"),
         "mpc_kept_plan_steps": sum(r["mpc"]["kept_plan_steps"] for r in rows),
         "mpc_braked_steps": sum(r["mpc"]["braked_steps"] for r in rows),
         "cbf_infeasible_steps": sum(r["cbf"]["infeasible_cbf_steps"] for r in rows),
