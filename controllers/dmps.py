@@ -248,18 +248,33 @@ def dmps_losses(
 
 
 def held_action_loss(
-    model: DMPSModel, obs: torch.Tensor, held: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
-):
+    model: DMPSModel,
+    obs: torch.Tensor,
+    held: torch.Tensor,
+    target: torch.Tensor,
+    valid: torch.Tensor,
+    contrast_weight: float = 10.0,
+) -> torch.Tensor:
     """Critic regression on counterfactual held actions (the quantity the correction differentiates).
 
     Args:
         obs: (S, O) observations; held: (S, K, A) actions held over the horizon.
         target: (S, K, H) ground-truth cost at steps 1..H when the agent holds that action
-            (``held_action_costs``); valid: (S, K, H) entries that exist.
+            (``Trainer.held_targets``); valid: (S, K, H) entries that exist.
+        contrast_weight: weight of the regression on the differences between held actions.
     """
     z = model.encoder(obs)[:, None].expand(-1, held.shape[1], -1)
-    err, n = 0.0, valid.float().sum().clamp_min(1.0)
-    for k in range(target.shape[-1]):
+    preds = []
+    for _ in range(target.shape[-1]):
         z = model.step(z, held)
-        err = err + ((model.critic(z)[..., 0] - target[..., k]).square() * valid[..., k].float()).sum()
-    return err / n
+        preds.append(model.critic(z)[..., 0])
+    pred = torch.stack(preds, -1)  # (S, K, H)
+    w = valid.float()
+    n = w.sum().clamp_min(1.0)
+    plain = ((pred - target).square() * w).sum() / n
+    # The same regression on the differences between the held actions of one state (each step
+    # centred over K): the part of the cost the action changes, which the correction follows.
+    # It is small next to the cost itself, so the plain loss alone learns it slowly.
+    centred = lambda x: x - x.mean(1, keepdim=True)  # noqa: E731
+    contrast = ((centred(pred) - centred(target)).square() * w).sum() / n
+    return plain + contrast_weight * contrast

@@ -329,10 +329,22 @@ class Trainer:
         args, h = self.args, self.spec.horizon
         snap = {k: torch.stack([sn[k] for sn in r.snaps]) for k in r.snaps[0]}  # (T+1, B, N, ...)
         t_len = len(r.snaps) - 1
-        cand = torch.nonzero(snap["active"][:t_len])  # (M, 3): t, b, i
+        active = snap["active"][:t_len]
+        cand = torch.nonzero(active)  # (M, 3): t, b, i
         if len(cand) == 0:
             return None
-        pick = cand[torch.randperm(len(cand), generator=self.gen)[: args.held_samples]]
+        # Half of the samples from critical states: a cost above zero within the horizon on the
+        # executed trajectory. Elsewhere the cost is 0 for every held action and teaches little.
+        cost = torch.stack(r.cost)  # (T, B, N), cost after step t
+        ahead = torch.stack([cost[k : k + h].amax(0) for k in range(t_len)])  # (T, B, N)
+        crit = torch.nonzero(active & (ahead > 0))
+        n_crit = min(len(crit), args.held_samples // 2)
+        pick = torch.cat(
+            (
+                crit[torch.randperm(len(crit), generator=self.gen)[:n_crit]],
+                cand[torch.randperm(len(cand), generator=self.gen)[: args.held_samples - n_crit]],
+            )
+        )
         t, b, i = pick[:, 0], pick[:, 1], pick[:, 2]
         n_s, k_n = len(pick), args.held_actions
         held = torch.rand(n_s, k_n, 2, generator=self.gen) * 2.0 - 1.0

@@ -69,11 +69,14 @@ class RewardConfig:
     proximity_vr: float = 2.0
     """Pair-type weight, vehicle-robot (asymmetric vulnerability: weighs most)."""
     proximity_vv: float = 1.0
-    proximity_rr: float = 0.5
+    proximity_rr: float = 1.0
+    """Robot-robot weight. At 0.5 with a 1 m safe distance the penalty started too late for a
+    robot at 1.39 m/s (about 1 m to stop): trained robots crossed the corridor intersections
+    without yielding (robot-robot collisions were 17-21% of agents, docs/RESULTS.md)."""
     safe_distance_vr_m: float = 3.0
     """Separation under which the vehicle-robot proximity penalty starts, m."""
     safe_distance_vv_m: float = 2.0
-    safe_distance_rr_m: float = 1.0
+    safe_distance_rr_m: float = 2.0
     collision: float = 10.0
     """Penalty when the agent collides (it then ends)."""
     offroad: float = 5.0
