@@ -540,9 +540,25 @@ def fcl_recheck(p: MPCProblem, ego_poses: np.ndarray) -> tuple[bool, int]:
     return len(contacts) == 0, len(contacts)
 
 
+def realisable(p: MPCProblem, u) -> np.ndarray:
+    """``u`` (normalised) with its acceleration clipped to what the simulator realises from the
+    current speed: it clamps the speed to [0, v_max], so braking while stopped moves like a zero
+    acceleration. The NLP has the speed bounds as constraints instead (no clamp), so a fixed first
+    action is mapped to the same motion before it is fixed."""
+    par = p.sim_cfg.vehicle if p.is_vehicle else p.sim_cfg.robot
+    mid, half = accel_map(par)
+    v, dt = float(p.x0[3] if p.is_vehicle else p.x0[1]), p.sim_cfg.dt_s
+    a_lo = max(par.accel_min_mps2, -v / dt)
+    a_hi = max(min(par.accel_max_mps2, (par.speed_max_mps - v) / dt), a_lo)
+    out = np.array(u, float)
+    out[0] = np.clip(out[0], (a_lo - mid) / half, (a_hi - mid) / half)
+    return out
+
+
 def safe_continuation(p: MPCProblem, u0, cfg: NMPCConfig = NMPCConfig(), fcl: bool = False) -> MPCResult:
-    """Does a safe continuation exist after taking ``u0`` first? (NMPC with u_0 fixed.)"""
-    u0 = np.asarray(u0, float)
+    """Does a safe continuation exist after taking ``u0`` first? (NMPC with u_0 fixed; u_0 is first
+    mapped to the motion the simulator realises, ``realisable``.)"""
+    u0 = realisable(p, u0)
     brake = np.array([-1.0, u0[1] if p.is_vehicle else 0.0])
     starts = {"hold": u0, "brake_after": brake, "nominal_after": np.asarray(p.nominal, float)}
     return solve_multistart(p, cfg, starts, u0=u0, fcl=fcl)

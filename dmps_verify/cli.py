@@ -351,15 +351,23 @@ def cmd_compare(args) -> int:
                 scen = generate(args.scenario if args.scenario in DENSITIES else "dense", args.seed + e)
                 rec = cmp.record_episode(scen, policy)
                 crit = cmp.critical_states(rec, policy)
+                pre = cmp.pre_collision_states(rec)
                 quota = max(1, -(-args.max_states // args.episodes))
-                idx = np.linspace(0, len(crit) - 1, min(quota, len(crit))).astype(int) if crit else []
-                pick = [crit[k] for k in idx]
+                # Up to half the quota before real collisions, the rest spread over the others.
+                pick = (
+                    [pre[k] for k in np.linspace(0, len(pre) - 1, min(quota // 2, len(pre))).astype(int)] if pre else []
+                )
+                rest = [c for c in crit if c not in set(pick)]
+                n_rest = min(quota - len(pick), len(rest))
+                pick += [rest[k] for k in np.linspace(0, len(rest) - 1, n_rest).astype(int)] if n_rest else []
+                pre_set = set(pre)
                 for t, i in pick:
                     if len(rows) >= args.max_states:
                         break
-                    rows.append(cmp.sweep_row(args.seed + e, cmp.compare_state(rec, policy, t, i)))
+                    source = "pre-collision" if (t, i) in pre_set else "critical"
+                    rows.append(cmp.sweep_row(args.seed + e, cmp.compare_state(rec, policy, t, i), source))
                     bar.update(task, completed=len(rows))
-                summaries.append(len(crit))
+                summaries.append({"critical": len(crit), "pre_collision": len(pre)})
         summary = cmp.write_sweep(rows, out)
         summary.update(
             {"episodes": args.episodes, "critical_states_found": summaries, "checkpoint": str(args.checkpoint or "")}

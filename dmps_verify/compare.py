@@ -2,7 +2,10 @@
 
 For one agent at one state of a recorded episode: the nominal action ``a_n`` (the policy's mean),
 the DMPS action ``a_d``, the CBF action ``a_c`` and the MPC action ``a*`` (multi-start NMPC, H = 10,
-the others on their recorded future: replayed ground truth), all in normalised units.
+the others on their recorded future: replayed ground truth), all in normalised units. The
+nominal and DMPS actions are compared as the motion the simulator realises from the current speed
+(``controllers.nmpc.realisable``: it clamps the speed, so braking while stopped is a zero
+acceleration); ``actions_raw`` keeps the policy's outputs.
 
 Divergence measures: ``||a_d - a*||``, ``||a_c - a*||``, the correction ratio
 ``||a_d - a_n|| / ||a* - a_n||``, the cosine between ``a_d - a_n`` and ``a* - a_n``, and the oracle
@@ -16,7 +19,8 @@ Classification of ``a_d``:
 - ``over-corrected``: safe, farther than ``CLOSE`` from ``a*`` and correcting more than it;
 - ``under-corrected``: not safe, and the correction points toward ``a*`` (cosine >= 0) or there
   was none to make;
-- ``wrong direction``: not safe, and the correction points away from ``a*`` (cosine < 0).
+- ``wrong direction``: not safe, and the correction points away from ``a*`` (cosine < 0);
+- ``no safe action``: the multi-start NMPC finds no feasible solution (too late for any action).
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ from controllers.nmpc import (
     NMPCConfig,
     default_starts,
     problem_from_scene,
+    realisable,
     relevant_agents,
     safe_continuation,
     solve_multistart,
@@ -64,6 +69,8 @@ class Recording:
     low: torch.Tensor
     high: torch.Tensor
     cfg: object
+    status: np.ndarray | None = None
+    """(T, N) status codes (``sim.state``)."""
 
 
 def record_episode(scenario: Scenario, policy) -> Recording:
@@ -86,7 +93,7 @@ def record_episode(scenario: Scenario, policy) -> Recording:
     ended = np.isin(status, (2, 3, 4))
     first_end = ended & ~np.vstack((np.zeros((1, ended.shape[1]), bool), ended[:-1]))
     on_map = (status == 1) | first_end
-    return Recording(scenes, obs_l, nom_l, np.array(poses), on_map, env.stepper.low, env.stepper.high, cfg)
+    return Recording(scenes, obs_l, nom_l, np.array(poses), on_map, env.stepper.low, env.stepper.high, cfg, status)
 
 
 def _unit_dist(a, b) -> float:
@@ -122,6 +129,11 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
     p = _mpc_problem(rec, t, i, a_n, cfg)
     mpc = solve_multistart(p, cfg, default_starts(p, cfg, {"dmps": a_d, "cbf": a_c}))
     a_star = mpc.action if mpc.action is not None else np.full(2, np.nan)
+    # Divergences compare the motions the simulator realises: it clamps the speed, so e.g. braking
+    # while stopped is a zero acceleration (the CBF's bounds and the NMPC's constraints already
+    # fold this in; the policy's raw outputs do not).
+    a_n_raw, a_d_raw = a_n, a_d
+    a_n, a_d = realisable(p, a_n_raw), realisable(p, a_d_raw)
 
     def safe(u) -> bool:
         return bool(safe_continuation(p, np.clip(u, -1, 1), cfg).feasible)
@@ -146,10 +158,12 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
             prev = al
     d_move, s_move = a_d - a_n, a_star - a_n
     dn, sn = float(np.linalg.norm(d_move)), float(np.linalg.norm(s_move))
-    ratio = dn / sn if sn > 1e-9 else (0.0 if dn <= 1e-9 else math.inf)
-    cosine = float(d_move @ s_move / (dn * sn)) if dn > 1e-9 and sn > 1e-9 else None
+    ratio = dn / sn if sn > 1e-6 else (0.0 if dn <= 1e-6 else math.inf)
+    cosine = float(d_move @ s_move / (dn * sn)) if dn > 1e-6 and sn > 1e-6 else None
     dist_d = _unit_dist(a_d, a_star)
-    if safe_flags["dmps"]:
+    if not mpc.feasible:
+        cls = "no safe action"  # the NMPC finds no safe continuation from any first action tried
+    elif safe_flags["dmps"]:
         cls = "safe and close" if (ratio <= 1.0 or dist_d <= CLOSE) else "over-corrected"
     else:
         cls = "wrong direction" if (cosine is not None and cosine < 0) else "under-corrected"
@@ -166,6 +180,7 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
         "agent": i,
         "kind": "vehicle" if veh else "robot",
         "actions": {"nominal": phys(a_n), "dmps": phys(a_d), "cbf": phys(a_c), "mpc": phys(a_star)},
+        "actions_raw": {"nominal": phys(a_n_raw), "dmps": phys(a_d_raw)},
         "actions_normalised": {
             "nominal": a_n.tolist(),
             "dmps": a_d.tolist(),
@@ -252,8 +267,11 @@ def plot_safe_set(grid: dict, result: dict, path: str | Path) -> Path:
     return path
 
 
-def critical_states(rec: Recording, policy, correction_min: float = 0.05, separation_m: float = 2.0) -> list:
-    """(t, i) where DMPS corrects by more than ``correction_min`` or i is within ``separation_m`` of another."""
+def critical_states(rec: Recording, policy, correction_min: float = 0.05, ttc_s: float = 3.0) -> list:
+    """(t, i) where DMPS corrects agent i by more than ``correction_min`` (normalised), or where i
+    closes in on another agent: centres within 12 m (3 m between two robots), approaching at more
+    than 0.1 m/s, and meeting within ``ttc_s`` at that rate. (Plain small separation is not
+    enough: robots queued at a kerb stand within 2 m of each other and are trivially safe.)"""
     out = []
     for t, scene in enumerate(rec.scenes):
         act = np.nonzero(scene.active)[0]
@@ -262,17 +280,36 @@ def critical_states(rec: Recording, policy, correction_min: float = 0.05, separa
         mask = (rec.high > rec.low).to(rec.obs[t].dtype)
         res = correct(policy.agents.dmps, rec.obs[t][None], rec.nominal[t][None], mask)
         moved = (res.corrected[0] - rec.nominal[t]).norm(dim=-1).numpy()
-        d = np.hypot(*(scene.pos_m[:, None] - scene.pos_m[None]).transpose(2, 0, 1))
-        d[~scene.active[None, :].repeat(len(d), 0)] = np.inf
-        np.fill_diagonal(d, np.inf)
+        rel_p = scene.pos_m[None] - scene.pos_m[:, None]  # (N, N, 2): j relative to i
+        rel_v = scene.velocity_mps[None] - scene.velocity_mps[:, None]
+        dist = np.linalg.norm(rel_p, axis=-1)
+        closing = -(rel_p * rel_v).sum(-1) / np.maximum(dist, 1e-6)
+        robots = ~scene.is_vehicle
+        near = np.where(robots[:, None] & robots[None, :], 3.0, 12.0)
+        pair = (dist < near) & (closing > 0.1) & (dist / np.maximum(closing, 1e-6) < ttc_s)
+        pair &= scene.active[None, :] & ~np.eye(scene.n, dtype=bool)
         for i in act:
-            if moved[i] > correction_min or d[i].min() < separation_m:
+            if moved[i] > correction_min or pair[i].any():
+                out.append((t, int(i)))
+    return out
+
+
+def pre_collision_states(rec: Recording, lead_steps=(5, 10, 15)) -> list:
+    """(t, i) at ``lead_steps`` steps before each collision of the episode, for both partners: the
+    states where a safety layer had to act."""
+    out = []
+    hit = (rec.status == 3) & ~np.vstack((np.zeros((1, rec.status.shape[1]), bool), rec.status[:-1] == 3))
+    for tc, i in zip(*np.nonzero(hit), strict=True):
+        for k in lead_steps:
+            t = int(tc) - k
+            if t >= 0 and rec.scenes[t].active[i]:
                 out.append((t, int(i)))
     return out
 
 
 SWEEP_FIELDS = (
     "episode",
+    "source",
     "t_s",
     "agent",
     "kind",
@@ -293,10 +330,12 @@ SWEEP_FIELDS = (
 )
 
 
-def sweep_row(episode: int, r: dict) -> dict:
+def sweep_row(episode: int, r: dict, source: str = "critical") -> dict:
+    """One line of the sweep table; ``source`` is ``pre-collision`` or ``critical``."""
     d, s = r["divergence"], r["safe"]
     return {
         "episode": episode,
+        "source": source,
         "t_s": round(r["t_s"], 2),
         "agent": r["agent"],
         "kind": r["kind"],
@@ -334,8 +373,15 @@ def write_sweep(rows: list[dict], out: Path) -> dict:
     counts = {c: sum(r["classification"] == c for r in feas) for c in classes}
     dd = np.array([r["dmps_to_mpc"] for r in feas])
     dc = np.array([r["cbf_to_mpc"] for r in feas])
+    pre = [r for r in feas if r["source"] == "pre-collision"]
     summary = {
         "states": len(rows),
+        "pre_collision_states": sum(r["source"] == "pre-collision" for r in rows),
+        "pre_collision_mpc_feasible": len(pre),
+        "pre_collision_classification": {c: sum(r["classification"] == c for r in pre) for c in classes},
+        "pre_collision_nominal_safe_share": float(np.mean([r["safe_nominal"] for r in pre])) if pre else None,
+        "pre_collision_dmps_safe_share": float(np.mean([r["safe_dmps"] for r in pre])) if pre else None,
+        "pre_collision_cbf_safe_share": float(np.mean([r["safe_cbf"] for r in pre])) if pre else None,
         "mpc_feasible": len(feas),
         "classification": counts,
         "median_dmps_to_mpc": float(np.median(dd)) if len(dd) else None,
