@@ -26,7 +26,6 @@ Classification of ``a_d``:
 from __future__ import annotations
 
 import csv
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -158,13 +157,13 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
             prev = al
     d_move, s_move = a_d - a_n, a_star - a_n
     dn, sn = float(np.linalg.norm(d_move)), float(np.linalg.norm(s_move))
-    ratio = dn / sn if sn > 1e-6 else (0.0 if dn <= 1e-6 else math.inf)
+    ratio = dn / sn if sn > 1e-6 else (0.0 if dn <= 1e-6 else None)  # None: a* = a_n, DMPS moved
     cosine = float(d_move @ s_move / (dn * sn)) if dn > 1e-6 and sn > 1e-6 else None
     dist_d = _unit_dist(a_d, a_star)
     if not mpc.feasible:
         cls = "no safe action"  # the NMPC finds no safe continuation from any first action tried
     elif safe_flags["dmps"]:
-        cls = "safe and close" if (ratio <= 1.0 or dist_d <= CLOSE) else "over-corrected"
+        cls = "safe and close" if (ratio is None or ratio <= 1.0 or dist_d <= CLOSE) else "over-corrected"
     else:
         cls = "wrong direction" if (cosine is not None and cosine < 0) else "under-corrected"
     low, high = rec.low[i], rec.high[i]
