@@ -1,0 +1,79 @@
+"""dmps-verify compare: the record of one state, the realisable-action mapping, the CLI output."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from controllers.nmpc import problem_from_scene, realisable
+from controllers.scene import cv_prediction, scene_from_agents
+from dmps_verify import compare as cmp
+from dmps_verify.cli import main
+from dmps_verify.policies import default_policy
+from sim.config import SimConfig
+from sim.scenario import generate
+
+CLASSES = {"safe and close", "over-corrected", "under-corrected", "wrong direction", "no safe action"}
+
+
+def test_braking_while_stopped_is_realised_as_zero_acceleration():
+    cfg = SimConfig()
+    scene = scene_from_agents(
+        [
+            dict(kind="vehicle", x=0.0, y=-1.75, heading=0.0, speed=0.0),
+            dict(kind="vehicle", x=20.0, y=-1.75, heading=0.0, speed=5.0),
+        ],
+        cfg,
+    )
+    p = problem_from_scene(scene, 0, np.array([-1.0, 0.2]), cv_prediction(scene, np.array([1]), 10))
+    u = realisable(p, np.array([-1.0, 0.2]))
+    zero_accel = (0.0 - (-2.0)) / 6.0  # the normalised zero of [-8, 4] m/s^2
+    assert math.isclose(u[0], zero_accel, abs_tol=1e-12) and u[1] == 0.2
+    assert realisable(p, np.array([0.5, 0.0]))[0] == 0.5  # accelerating from standstill is realisable
+
+
+def test_compare_state_reports_every_measure():
+    pol = default_policy()
+    rec = cmp.record_episode(generate("light", 3), pol)
+    t = 40
+    i = int(np.nonzero(rec.scenes[t].active)[0][0])
+    r = cmp.compare_state(rec, pol, t, i, alpha_grid=4)
+    assert set(r["actions"]) == {"nominal", "dmps", "cbf", "mpc"}
+    assert set(r["safe"]) == {"nominal", "dmps", "cbf", "mpc"}
+    d = r["divergence"]
+    assert d["classification"] in CLASSES
+    assert d["alpha"] == pol.agents.dmps_cfg.alpha
+    if r["safe"]["mpc"]:
+        assert all(v is not None and np.isfinite(v) for v in r["actions"]["mpc"])
+        assert d["dmps_to_mpc"] >= 0 and d["cbf_to_mpc"] >= 0
+    grid = cmp.safe_set_map(rec, t, i, n=3)
+    assert grid["safe"].shape == ((3, 3) if grid["vehicle"] else (1, 5))
+
+
+def test_compare_cli_writes_json_and_map(tmp_path):
+    rc = main(
+        [
+            "compare",
+            "--scenario",
+            "light",
+            "--seed",
+            "3",
+            "--agent",
+            "0",
+            "--t",
+            "4.0",
+            "--grid",
+            "3",
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    assert rc == 0
+    out = json.loads((tmp_path / "compare.json").read_text())
+    for key in ("actions", "safe", "divergence", "mpc", "cbf"):
+        assert key in out
+    assert {"status", "starts", "spread", "solve_ms"} <= set(out["mpc"])
+    assert {"status", "slack", "solve_ms"} <= set(out["cbf"])
+    assert (tmp_path / "safe_set.png").stat().st_size > 1000
