@@ -94,6 +94,9 @@ class TrainArgs:
     """Agent states per iteration whose held-action costs are simulated (DMPS variants; 0: off)."""
     held_actions: int = 4
     """Held actions per sampled state: the executed one and random ones, uniform on the box."""
+    dmps_cost_scale: float = 1.0
+    """The critic learns this multiple of the simulator's safety cost (a larger scale moves its
+    softplus output off the flat part near zero, where dC/da is damped)."""
     held_coef: float = 1.0
     """Weight of the held-action critic loss (``controllers.dmps.held_action_loss``)."""
     fixed_push: float = 0.5
@@ -389,7 +392,7 @@ class Trainer:
                 half[None, None],
             )  # (S, K, N)
             cost = torch.where(others[:, None], w[:, None] * torch.relu(1.0 - sd / d_safe[:, None]), 0.0)
-            target[..., k - 1] = cost.amax(-1)
+            target[..., k - 1] = cost.amax(-1) * args.dmps_cost_scale
             valid[..., k - 1] = (ok_t & same_ep)[:, None].expand(-1, k_n)
         obs = torch.stack(r.obs)[t, b, i]
         return obs, held, target, valid
@@ -528,7 +531,7 @@ class Trainer:
         acts = torch.stack(r.exec_norm)
         cost = torch.stack(r.cost)  # cost after step t, i.e. at obs t+1
         valid = torch.stack([r.acted[0]] + r.valid_next)  # valid of obs t
-        target = torch.cat((torch.zeros(1, b, n), cost), 0)  # obs 0 has no measured cost: masked below
+        target = torch.cat((torch.zeros(1, b, n), cost), 0) * self.args.dmps_cost_scale  # obs 0: masked below
         valid = valid.clone()
         valid[0] = False
         obs, acts = obs.reshape(t1, b * n, o), acts.reshape(t1 - 1, b * n, 2)
