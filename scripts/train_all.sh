@@ -1,30 +1,45 @@
 #!/usr/bin/env bash
-# Trains every variant x seed into dmps_verify/models/<variant>/seed<k>/, one run at a time,
-# resuming whatever is already there (a run whose final checkpoint exists is skipped). Safe to
-# stop and start again. Each run's wall-clock time is appended to runs/train_times.tsv.
-#   STEPS (default 5e7 agent-steps), SEEDS (default "0 1 2"), VARIANTS (default all six).
+# Trains every variant x seed into dmps_verify/models/<variant>/seed<k>/, PARALLEL runs at a time
+# (default 2, one thread each: on this 2-core machine two single-thread runs give about twice the
+# agent-steps/s of one two-thread run), resuming whatever is already there (a run whose final
+# checkpoint has the budget is skipped). Safe to stop and start again. Each run's wall-clock time
+# is appended to runs/train_times.tsv and its log goes to runs/train_logs/<variant>_seed<k>.log.
+#   STEPS (default 2e7 agent-steps), SEEDS (default "0 1 2"), VARIANTS (default all six),
+#   PARALLEL (default 2), NUM_ENVS (default 32).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-STEPS=${STEPS:-50000000}
+export STEPS=${STEPS:-20000000}
 SEEDS=${SEEDS:-"0 1 2"}
 VARIANTS=${VARIANTS:-"dmps vanilla rs am dmps-no-pred dmps-no-grad"}
-mkdir -p runs
-for seed in $SEEDS; do
-  for variant in $VARIANTS; do
-    out="dmps_verify/models/$variant/seed$seed"
-    if [ -f "$out/final.json" ] && .venv/bin/python - "$out" "$STEPS" <<'PY'
+PARALLEL=${PARALLEL:-2}
+export NUM_ENVS=${NUM_ENVS:-32}
+mkdir -p runs/train_logs
+
+run_one() {
+  local variant=$1 seed=$2
+  local out="dmps_verify/models/$variant/seed$seed"
+  if [ -f "$out/final.json" ] && .venv/bin/python - "$out" "$STEPS" <<'PY'
 import json, sys
 info = json.load(open(f"{sys.argv[1]}/final.json"))["info"]
 sys.exit(0 if info["agent_steps"] >= int(float(sys.argv[2])) else 1)
 PY
-    then
-      echo "skip $variant seed $seed (done)"
-      continue
-    fi
-    start=$(date +%s)
-    .venv/bin/dmps-verify train --variant "$variant" --seed "$seed" --steps "$STEPS" --out "$out" --compile --resume
-    printf '%s\t%s\t%s\t%s\n' "$variant" "$seed" "$STEPS" "$(( $(date +%s) - start ))" >> runs/train_times.tsv
-    rm -f "$out/latest.safetensors" "$out/latest.json"  # ship the weights only; resume state is not needed
-    rm -rf "$out/tb"
+  then
+    echo "skip $variant seed $seed (done)"
+    return 0
+  fi
+  local start
+  start=$(date +%s)
+  OMP_NUM_THREADS=1 .venv/bin/dmps-verify train --variant "$variant" --seed "$seed" --steps "$STEPS" \
+    --num-envs "$NUM_ENVS" --out "$out" --compile --resume > "runs/train_logs/${variant}_seed${seed}.log" 2>&1
+  printf '%s\t%s\t%s\t%s\n' "$variant" "$seed" "$STEPS" "$(( $(date +%s) - start ))" >> runs/train_times.tsv
+  rm -f "$out/latest.safetensors" "$out/latest.json"  # ship the weights only; resume state is not needed
+  rm -rf "$out/tb"
+  echo "done $variant seed $seed"
+}
+export -f run_one
+
+for seed in $SEEDS; do
+  for variant in $VARIANTS; do
+    echo "$variant $seed"
   done
-done
+done | xargs -P "$PARALLEL" -L 1 bash -c 'run_one "$0" "$1"'
