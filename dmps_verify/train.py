@@ -97,6 +97,9 @@ class TrainArgs:
     dmps_cost_scale: float = 1.0
     """The critic learns this multiple of the simulator's safety cost (a larger scale moves its
     softplus output off the flat part near zero, where dC/da is damped)."""
+    held_cost: str = "all"
+    """Agents the held-action cost counts: ``all`` (the simulator's safety cost) or ``ahead``
+    (only those whose centre is in front of the agent: an experiment, docs/RESULTS.md)."""
     held_coef: float = 1.0
     """Weight of the held-action critic loss (``controllers.dmps.held_action_loss``)."""
     fixed_push: float = 0.5
@@ -383,6 +386,12 @@ class Trainer:
             same_ep = snap["episode"][tk, b] == snap["episode"][t, b]
             others = snap["active"][tk, b] & (slots[None] != i[:, None])  # (S, N)
             others = others & (ok_t & same_ep)[:, None]
+            if args.held_cost == "ahead":  # only agents whose centre is in front of the ego's
+                e_ego = torch.stack((torch.cos(hd), torch.sin(hd)), -1)  # (S, K, 2)
+                rel = snap["pos"][tk, b][:, None] - pos[:, :, None]  # (S, K, N, 2)
+                front = (rel * e_ego[:, :, None]).sum(-1) >= 0.0
+            else:
+                front = torch.ones(n_s, k_n, self.env.n_slots, dtype=torch.bool)
             sd = signed_distance(
                 pos[:, :, None],
                 hd[:, :, None],
@@ -391,7 +400,7 @@ class Trainer:
                 snap["heading"][tk, b][:, None],
                 half[None, None],
             )  # (S, K, N)
-            cost = torch.where(others[:, None], w[:, None] * torch.relu(1.0 - sd / d_safe[:, None]), 0.0)
+            cost = torch.where(others[:, None] & front, w[:, None] * torch.relu(1.0 - sd / d_safe[:, None]), 0.0)
             target[..., k - 1] = cost.amax(-1) * args.dmps_cost_scale
             valid[..., k - 1] = (ok_t & same_ep)[:, None].expand(-1, k_n)
         obs = torch.stack(r.obs)[t, b, i]
