@@ -1,0 +1,20 @@
+"""`dmps-verify bench safety --json` prints one parseable object with every layer's percentiles."""
+
+from __future__ import annotations
+
+import json
+
+from dmps_verify.cli import main
+
+KEYS = ("dmps", "cbf_osqp", "cbf_cvxpy", "nmpc_h10_cold", "nmpc_h10_warm", "nmpc_h30_warm", "nmpc_multistart")
+
+
+def test_bench_safety_json(capfd):
+    rc = main(["bench", "safety", "--json", "--scenes", "1", "--steps", "2", "--nmpc-agents", "2"])
+    assert rc == 0
+    out = capfd.readouterr().out  # native libraries' prints must not reach stdout
+    res = json.loads(out)
+    for key in KEYS:
+        rec = res[key]
+        assert rec["n"] >= 1
+        assert 0 < rec["p50_ms"] <= rec["p90_ms"] <= rec["p99_ms"]
