@@ -93,7 +93,7 @@ class CBFProblem:
     """(m,) lower bounds: A u + s >= b."""
     row_meta: np.ndarray
     """(m, 3) ints per row: the neighbour's slot (-1: top road edge, -2: bottom), the ego's disc,
-    the neighbour's disc (``labels`` spells them out)."""
+    the neighbour's disc (``label(k)`` spells row k out)."""
     u_lo: np.ndarray
     u_hi: np.ndarray
     is_vehicle: bool
@@ -104,10 +104,6 @@ class CBFProblem:
         if owner >= 0:
             return f"agent {owner} disc {e}-{o}"
         return f"road {'top' if owner == -1 else 'bottom'} disc {e}"
-
-    @property
-    def labels(self) -> tuple[str, ...]:
-        return tuple(self.label(k) for k in range(len(self.b)))
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,6 @@ class MPCShield:
     used: int = 0
     """Inputs of ``plan`` executed since it was solved."""
     out: dict | None = None
-    solves: int = 0
     kept: int = 0
     """Steps that fell back to the kept plan."""
     braked: int = 0
@@ -36,7 +35,6 @@ class MPCShield:
 
     def act(self, p: MPCProblem) -> np.ndarray:
         """The input (2,) to execute now, normalised units."""
-        self.solves += 1
         tries = [dict(warm_from=self.out)] if self.out is not None else []
         tries += [dict(guess=p.nominal), dict(guess=np.array([-1.0, p.nominal[1] if p.is_vehicle else 0.0]))]
         for kw in tries:

@@ -122,12 +122,7 @@ def bench_sim(
 def _dense_observations(b: int, steps: int = 100) -> tuple[torch.Tensor, torch.Tensor]:
     """Real observations of b dense scenes at t = 10 s under the scripted controller, and the
     per-slot component mask."""
-    from controllers.scripted import scripted_action
-
-    env = IntersectionEnv(SimConfig())
-    obs = env.reset([generate("dense", 1000 + s) for s in range(b)])
-    for _ in range(steps):
-        obs = env.step(scripted_action(env.batch, env.state, env.cfg)).obs
+    env, obs, _ = next(_safety_states(b, steps, 1, first_seed=1000))
     return obs, (env.stepper.high > env.stepper.low).float()
 
 
@@ -186,8 +181,9 @@ def bench_dmps(shipped_latent: int = 64, shipped_hidden: int = 64, repeats: int 
     return out
 
 
-def _safety_states(n_scenes: int, warmup_steps: int, steps: int):
-    """Consecutive states of ``n_scenes`` dense scenes under the scripted controller.
+def _safety_states(n_scenes: int, warmup_steps: int, steps: int, first_seed: int = 2000):
+    """Consecutive states of ``n_scenes`` dense scenes (seeds from ``first_seed``) under the
+    scripted controller.
 
     Yields (env, obs, nominal_norm) at each of ``steps`` steps after ``warmup_steps``; the
     scripted action is the nominal one the safety layers filter.
@@ -197,7 +193,7 @@ def _safety_states(n_scenes: int, warmup_steps: int, steps: int):
 
     cfg = SimConfig()
     env = IntersectionEnv(cfg)
-    obs = env.reset([generate("dense", 2000 + s) for s in range(n_scenes)])
+    obs = env.reset([generate("dense", first_seed + s) for s in range(n_scenes)])
     for t in range(warmup_steps + steps):
         phys = scripted_action(env.batch, env.state, cfg)
         if t >= warmup_steps:
@@ -329,13 +325,14 @@ def bench_safety(
     say("nmpc multi-start")
     cfg = NMPCConfig(horizon=10)
     multi = []
+    cbf_start = CBFFilter()  # the CBF action as a start (not timed): one OSQP set-up for all
     for _, b, i, _veh in chosen:
         for k in range(0, len(states), 3):
             scene, nom = scenes[k * n_scenes + b]
             if not scene.active[i]:
                 break
             p = problem_for(scene, i, nom[i], cfg)
-            cbf_a = CBFFilter().filter(scene, i, nom[i]).action
+            cbf_a = cbf_start.filter(scene, i, nom[i]).action
             obs_k, nom_k = states[k][1], states[k][2]
             d_a = correct(model, obs_k[b : b + 1, i : i + 1], nom_k[b : b + 1, i : i + 1], mask[i : i + 1])
             starts = default_starts(p, cfg, {"dmps": d_a.corrected[0, 0].double().numpy(), "cbf": cbf_a})

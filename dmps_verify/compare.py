@@ -37,13 +37,13 @@ from controllers.dmps import correct
 from controllers.nmpc import (
     NMPCConfig,
     default_starts,
-    problem_from_scene,
+    problem_for,
     realisable,
-    relevant_agents,
     safe_continuation,
     solve_multistart,
 )
 from controllers.scene import Scene, replay_prediction, scene_from_state
+from dmps_verify.simulate import on_map_of
 from sim.env import IntersectionEnv
 from sim.scenario import Scenario
 from sim.spaces import denormalize_action
@@ -89,10 +89,8 @@ def record_episode(scenario: Scenario, policy) -> Recording:
             break
         obs = env.step(policy(env.batch, st, obs)).obs
     status = np.array(status)
-    ended = np.isin(status, (2, 3, 4))
-    first_end = ended & ~np.vstack((np.zeros((1, ended.shape[1]), bool), ended[:-1]))
-    on_map = (status == 1) | first_end
-    return Recording(scenes, obs_l, nom_l, np.array(poses), on_map, env.stepper.low, env.stepper.high, cfg, status)
+    on = on_map_of(status)
+    return Recording(scenes, obs_l, nom_l, np.array(poses), on, env.stepper.low, env.stepper.high, cfg, status)
 
 
 def _unit_dist(a, b) -> float:
@@ -100,14 +98,11 @@ def _unit_dist(a, b) -> float:
 
 
 def _mpc_problem(rec: Recording, t: int, i: int, nominal: np.ndarray, cfg: NMPCConfig):
+    """Agent i's NMPC problem against the others' recorded future (replayed ground truth)."""
     scene = rec.scenes[t]
     others = np.array([j for j in np.nonzero(rec.on_map[t])[0] if j != i], dtype=int)
     pred = replay_prediction(rec.poses, rec.on_map, t, others, cfg.horizon, scene.half_extent_m)
-    keep = relevant_agents(scene, i, pred, cfg.margin_m)
-    from controllers.scene import Prediction
-
-    pred = Prediction(pred.agents[keep], pred.poses[:, keep], pred.half_extent_m[keep], pred.source)
-    return problem_from_scene(scene, i, nominal, pred)
+    return problem_for(scene, i, nominal, cfg, pred)
 
 
 def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPCConfig(), alpha_grid: int = 24) -> dict:

@@ -71,12 +71,16 @@ class Trace:
     half: np.ndarray
 
     def on_map(self) -> np.ndarray:
-        """(T, N) the agent's footprint is on the map at that pose: active, or at the pose where
-        it just ended (so a collision pose is included in exact re-checks)."""
-        active = self.status == 1
-        ended = np.isin(self.status, (2, 3, 4))
-        first_end = ended & ~np.vstack((np.zeros((1, ended.shape[1]), bool), ended[:-1]))
-        return active | first_end
+        """(T, N) ``on_map_of`` this trace's status codes."""
+        return on_map_of(self.status)
+
+
+def on_map_of(status: np.ndarray) -> np.ndarray:
+    """(T, N) the agent's footprint is on the map at that pose: active, or at the pose where it
+    just ended (so a collision pose is included in exact re-checks)."""
+    ended = np.isin(status, (2, 3, 4))
+    first_end = ended & ~np.vstack((np.zeros((1, ended.shape[1]), bool), ended[:-1]))
+    return (status == 1) | first_end
 
 
 @dataclass(frozen=True)
