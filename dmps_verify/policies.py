@@ -74,7 +74,8 @@ class LoadedPolicy:
 def load_policy(directory: str | Path, name: str = "final") -> LoadedPolicy:
     """Loads a training checkpoint (raises ``CheckpointError`` on a bad file)."""
     state, info = checkpoint.load(directory, name)
-    args = TrainArgs(**info["args"])
+    # Checkpoints from before the encounter features observed the 9 raw object features only.
+    args = TrainArgs(**{"encounter_features": False, **info["args"]})
     spec = variant_spec(args.variant)
     agents = Agents(args, info["obs_dim"], info["n_slots"], spec.discrete, spec.horizon)
     try:
@@ -84,7 +85,7 @@ def load_policy(directory: str | Path, name: str = "final") -> LoadedPolicy:
             f"{directory}/{name}: weights do not fit the recorded config ({exc})"
         ) from None
     agents.eval()
-    cfg = sim_config_for(spec, SimConfig(lidar_beams=args.lidar_beams))
+    cfg = sim_config_for(spec, SimConfig(lidar_beams=args.lidar_beams, encounter_features=args.encounter_features))
     return LoadedPolicy(args.variant, args, agents, cfg, info["n_vehicles"])
 
 

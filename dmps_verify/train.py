@@ -77,6 +77,9 @@ class TrainArgs:
     clipped to the bounds, so a mean far outside them stops exploring (every sample executes the
     same bound); the penalty keeps the means near the box."""
     lidar_beams: int = 32
+    encounter_features: bool = True
+    """``SimConfig.encounter_features``: closeness and closest-approach features per listed object.
+    Checkpoints written before it existed load with it off."""
     dmps_latent: int = 64
     """Latent size of the shipped DMPS model (the paper's 256 is ``--dmps-latent 256``)."""
     dmps_hidden: int = 64
@@ -189,7 +192,9 @@ class Trainer:
     def __init__(self, args: TrainArgs):
         self.args = args
         self.spec = variant_spec(args.variant)
-        self.cfg = sim_config_for(self.spec, SimConfig(lidar_beams=args.lidar_beams))
+        self.cfg = sim_config_for(
+            self.spec, SimConfig(lidar_beams=args.lidar_beams, encounter_features=args.encounter_features)
+        )
         torch.manual_seed(args.seed)
         self.gen = torch.Generator().manual_seed(args.seed)
         n_v, n_r = DENSITIES[args.density]

@@ -125,6 +125,10 @@ class SimConfig:
     """Length of the object list of nearest agents in the observation."""
     object_range_m: float = 30.0
     """Agents farther than this are left out of the object list, m."""
+    encounter_features: bool = True
+    """Append the encounter features of ``sim.spaces.ENCOUNTER_FEATURES`` to each object of the list
+    (near-field closeness, time to and clearance at the closest approach under constant velocity).
+    Off, the object list is the 9 raw features of the first checkpoints (docs/RESULTS.md)."""
     chunk_size: int = 64
     """The step processes the batch in chunks of this many scenarios (memory traffic)."""
     vehicle: VehicleParams = field(default_factory=VehicleParams)

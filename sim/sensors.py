@@ -12,7 +12,7 @@ import torch
 from sim.config import SimConfig
 from sim.geometry import ray_box_distance, signed_distance, wrap_angle
 from sim.map import LANE_WIDTH_M, ROAD_EDGE_Y_M, ROAD_HALF_LENGTH_M
-from sim.spaces import normalize_action
+from sim.spaces import normalize_action, object_features
 
 
 def beam_offsets(n_beams: int, dtype=torch.float32) -> torch.Tensor:
@@ -125,17 +125,52 @@ def gather_partners(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(flat, 2, ix)
 
 
-def object_list(state, batch, cfg: SimConfig) -> torch.Tensor:
-    """(B, N, k, 9) the k nearest active agents within range, in the ego frame.
+ENCOUNTER_SCALE_M = 2.0
+"""Length scale of the closeness features, m: about a robot's stopping distance plus its length."""
+TCPA_HORIZON_S = 8.0
 
-    Features as in ``sim.spaces.OBJECT_FEATURES``: valid flag, relative position / range,
-    relative velocity / 14 m/s, relative heading (cos, sin), class, signed gap / range.
+
+def encounter_features(
+    rel_m: torch.Tensor, dv_mps: torch.Tensor, gap_m: torch.Tensor, radii_m: torch.Tensor
+) -> list[torch.Tensor]:
+    """Closeness now, time to the closest point of approach (CPA) and clearance there.
+
+    Under constant velocities the centre separation is ``rel + dv * t``; its minimum over t >= 0 is
+    at ``t* = clip(-rel . dv / |dv|^2, 0, TCPA_HORIZON_S)``. The clearance there is the centre
+    distance less ``radii_m`` (the sum of both bounding radii, so it is conservative).
+
+    Args:
+        rel_m, dv_mps: (..., 2) the other's position and velocity relative to the ego.
+        gap_m: (...) signed footprint distance now; radii_m: broadcastable to gap_m.
+
+    Returns:
+        [exp(-gap+ / s), t* / horizon, exp(-clearance+ / s)] with s = ``ENCOUNTER_SCALE_M``.
+    """
+    speed2 = dv_mps.square().sum(-1)
+    t_star = -(rel_m * dv_mps).sum(-1) / speed2.clamp_min(1e-9)
+    t_star = torch.where(speed2 > 1e-9, t_star, 0.0).clamp(0.0, TCPA_HORIZON_S)
+    at_cpa = (rel_m + dv_mps * t_star[..., None]).norm(dim=-1)
+    clearance = (at_cpa - radii_m).clamp_min(0.0)
+    return [
+        torch.exp(-gap_m.clamp_min(0.0) / ENCOUNTER_SCALE_M),
+        t_star / TCPA_HORIZON_S,
+        torch.exp(-clearance / ENCOUNTER_SCALE_M),
+    ]
+
+
+def object_list(state, batch, cfg: SimConfig) -> torch.Tensor:
+    """(B, N, k, F) the k nearest active agents within range, in the ego frame.
+
+    Features as in ``sim.spaces.object_features(cfg)``: valid flag, relative position / range,
+    relative velocity / 14 m/s, relative heading (cos, sin), class, signed gap / range, then (with
+    ``cfg.encounter_features``) the encounter features of ``encounter_features``.
     """
     b, n = state.speed_mps.shape
     k = min(cfg.k_nearest, n - 1)
     dtype = state.pos_m.dtype
+    n_feat = len(object_features(cfg))
     if k <= 0:
-        return torch.zeros(b, n, cfg.k_nearest, 9, dtype=dtype)
+        return torch.zeros(b, n, cfg.k_nearest, n_feat, dtype=dtype)
     idx, valid = nearest_partners(state.pos_m, state.active, k, cfg.object_range_m)
 
     def gather(x):
@@ -155,21 +190,22 @@ def object_list(state, batch, cfg: SimConfig) -> torch.Tensor:
         other_heading,
         batch.half_extent_m[idx],
     )
-    feats = torch.stack(
-        (
-            valid.to(dtype),
-            (c * rel[..., 0] + s * rel[..., 1]) / cfg.object_range_m,
-            (-s * rel[..., 0] + c * rel[..., 1]) / cfg.object_range_m,
-            (c * dv[..., 0] + s * dv[..., 1]) / 14.0,
-            (-s * dv[..., 0] + c * dv[..., 1]) / 14.0,
-            torch.cos(other_heading - state.heading_rad[..., None]),
-            torch.sin(other_heading - state.heading_rad[..., None]),
-            other_vehicle.to(dtype),
-            gap / cfg.object_range_m,
-        ),
-        dim=-1,
-    )
+    cols = [
+        valid.to(dtype),
+        (c * rel[..., 0] + s * rel[..., 1]) / cfg.object_range_m,
+        (-s * rel[..., 0] + c * rel[..., 1]) / cfg.object_range_m,
+        (c * dv[..., 0] + s * dv[..., 1]) / 14.0,
+        (-s * dv[..., 0] + c * dv[..., 1]) / 14.0,
+        torch.cos(other_heading - state.heading_rad[..., None]),
+        torch.sin(other_heading - state.heading_rad[..., None]),
+        other_vehicle.to(dtype),
+        gap / cfg.object_range_m,
+    ]
+    if cfg.encounter_features:
+        radius = batch.half_extent_m.norm(dim=-1)  # (N,) bounding-circle radii
+        cols += encounter_features(rel, dv, gap, radius[None, :, None] + radius[idx])
+    feats = torch.stack(cols, dim=-1)
     feats = torch.where(valid[..., None], feats, 0.0)
     if k < cfg.k_nearest:
-        feats = torch.cat((feats, torch.zeros(b, n, cfg.k_nearest - k, 9, dtype=dtype)), dim=2)
+        feats = torch.cat((feats, torch.zeros(b, n, cfg.k_nearest - k, n_feat, dtype=dtype)), dim=2)
     return feats

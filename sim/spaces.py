@@ -34,6 +34,16 @@ PROPRIO_FEATURES = (
 """Proprioception, one entry per feature (DESIGN.md section 3)."""
 OBJECT_FEATURES = ("valid", "dx", "dy", "dvx", "dvy", "cos_dheading", "sin_dheading", "is_vehicle", "gap")
 """Per object of the k-nearest list, in the ego frame, scaled to about [-1, 1]."""
+ENCOUNTER_FEATURES = ("closeness", "tcpa", "cpa_closeness")
+"""Appended per object when ``SimConfig.encounter_features`` is on, each in [0, 1]: exp(-gap / 2 m)
+(resolves the last metres, which gap / 30 m squeezes into 0.07), the time to the closest point of
+approach under constant velocities / 8 s (clipped to [0, 8] s; 0 when separating), and
+exp(-clearance / 2 m) at that point (clearance: centre distance less both bounding radii)."""
+
+
+def object_features(cfg: SimConfig) -> tuple[str, ...]:
+    """The per-object feature names of the observation under ``cfg``."""
+    return OBJECT_FEATURES + (ENCOUNTER_FEATURES if cfg.encounter_features else ())
 
 
 @dataclass(frozen=True)
@@ -83,7 +93,7 @@ def denormalize_action(a_norm: torch.Tensor, low: torch.Tensor, high: torch.Tens
 
 
 def obs_dim(cfg: SimConfig) -> int:
-    return len(PROPRIO_FEATURES) + cfg.k_nearest * len(OBJECT_FEATURES) + cfg.lidar_beams
+    return len(PROPRIO_FEATURES) + cfg.k_nearest * len(object_features(cfg)) + cfg.lidar_beams
 
 
 def observation_space(cfg: SimConfig) -> gymnasium.spaces.Box:

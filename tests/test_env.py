@@ -107,12 +107,36 @@ def test_lidar_golden():
 def test_observation_layout_and_inactive_zero():
     env = IntersectionEnv(SimConfig(lidar_beams=16, k_nearest=4), dtype=D)
     obs = env.reset([generate("dense", 3)])
-    assert obs.shape == (1, 25, 14 + 4 * 9 + 16)
+    assert obs.shape == (1, 25, 14 + 4 * 12 + 16)
+    plain = IntersectionEnv(SimConfig(lidar_beams=16, k_nearest=4, encounter_features=False), dtype=D)
+    assert plain.reset([generate("dense", 3)]).shape == (1, 25, 14 + 4 * 9 + 16)
     waiting = ~env.state.active[0]
     assert waiting.any() and (obs[0][waiting] == 0).all()
     assert torch.isfinite(obs).all()
     active = env.state.active[0]
     assert (obs[0, active, 0] == 1).all()
+
+
+def test_encounter_features_by_hand():
+    from sim.sensors import ENCOUNTER_SCALE_M, TCPA_HORIZON_S, encounter_features
+
+    # Head-on at 2 m/s closing, 10 m apart, offset 1 m sideways: CPA after 5 s at 1 m.
+    rel = torch.tensor([[10.0, 1.0]], dtype=D)
+    dv = torch.tensor([[-2.0, 0.0]], dtype=D)
+    close, tcpa, cpa = encounter_features(rel, dv, torch.tensor([9.0], dtype=D), torch.tensor([0.5], dtype=D))
+    assert float(close[0]) == pytest.approx(math.exp(-9.0 / ENCOUNTER_SCALE_M))
+    assert float(tcpa[0]) == pytest.approx(5.0 / TCPA_HORIZON_S)
+    assert float(cpa[0]) == pytest.approx(math.exp(-0.5 / ENCOUNTER_SCALE_M))
+    # Separating: the closest approach is now; no relative motion: also now.
+    for v in ([2.0, 0.0], [0.0, 0.0]):
+        _, tcpa, cpa = encounter_features(
+            rel, torch.tensor([v], dtype=D), torch.tensor([9.0], dtype=D), torch.tensor([0.5], dtype=D)
+        )
+        assert float(tcpa[0]) == 0.0
+        assert float(cpa[0]) == pytest.approx(math.exp(-(math.hypot(10.0, 1.0) - 0.5) / ENCOUNTER_SCALE_M))
+    # Overlapping footprints: closeness saturates at 1.
+    close, _, _ = encounter_features(rel, dv, torch.tensor([-0.2], dtype=D), torch.tensor([0.5], dtype=D))
+    assert float(close[0]) == 1.0
 
 
 def test_episode_ends_and_freezes():
