@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import osqp
@@ -126,6 +126,8 @@ class CBFResult:
     solve_ms: float
     iterations: int
     n_rows: int
+    build_ms: float = math.nan
+    """Time spent building the rows (``filter_scene``: this agent's share of the scene's), ms."""
 
 
 def _bounds(scene: Scene, i: int) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -232,6 +234,135 @@ def build_problem(scene: Scene, i: int, nominal: np.ndarray, cfg: CBFConfig = CB
     scale = np.where(tiny, 1.0, norm)
     a_mat, b_vec = a_mat / scale[:, None], b_vec / scale
     return CBFProblem(nominal, a_mat, b_vec, meta.astype(int), lo, hi, veh)
+
+
+def build_problems(scene: Scene, nominal: np.ndarray, cfg: CBFConfig = CBFConfig()) -> dict[int, CBFProblem]:
+    """``build_problem`` for every active agent of ``scene`` at once, vectorised over the agents.
+
+    ``nominal``: (N, 2) normalised actions. Returns {slot: problem}; each problem equals
+    ``build_problem(scene, slot, nominal[slot], cfg)`` (same rows in the same order).
+    """
+    g1, g2 = cfg.gamma1, cfg.gamma2
+    act = np.nonzero(scene.active)[0]
+    if not len(act):
+        return {}
+    sim = scene.cfg
+    veh = scene.is_vehicle[act]
+    nom = np.asarray(nominal, dtype=float)[act].copy()
+    nom[~veh, 1] = 0.0
+    # Input bounds (as _bounds, per class).
+    mid = np.empty(len(act))
+    half = np.empty(len(act))
+    a_min, a_max, v_max = (np.empty(len(act)) for _ in range(3))
+    for flag, par in ((True, sim.vehicle), (False, sim.robot)):
+        m = veh == flag
+        mid[m], half[m] = accel_map(par)
+        a_min[m], a_max[m], v_max[m] = par.accel_min_mps2, par.accel_max_mps2, par.speed_max_mps
+    v = scene.speed_mps[act]
+    a_lo = np.maximum(a_min, -v / sim.dt_s)
+    a_hi = np.maximum(np.minimum(a_max, (v_max - v) / sim.dt_s), a_lo)
+    lo = np.stack(((a_lo - mid) / half, np.where(veh, -1.0, 0.0)), -1)
+    hi = np.stack(((a_hi - mid) / half, np.where(veh, 1.0, 0.0)), -1)
+    # Ego disc covers, padded to the largest disc count; radius per agent.
+    covers = [disc_cover(scene.half_extent_m[i]) for i in act]
+    n_disc = np.array([len(c.offsets_m) for c in covers])
+    dm = int(n_disc.max())
+    off = np.zeros((len(act), dm))
+    for k, c in enumerate(covers):
+        off[k, : len(c.offsets_m)] = c.offsets_m
+    ego_ok = np.arange(dm)[None] < n_disc[:, None]  # (A, Dm)
+    rad = np.array([c.radius_m for c in covers])
+    # Ego kinematics: c'' = J u + k per disc (see build_problem).
+    l_r = 0.5 * sim.vehicle.wheelbase_m
+    steer_max = sim.vehicle.steer_max_rad
+    beta = np.where(veh, np.arctan(0.5 * np.tan(scene.steer_rad[act])), 0.0)
+    psi = np.where(veh, scene.heading_rad[act], scene.route_heading_rad[act])
+    e_c = np.stack((np.cos(psi + beta), np.sin(psi + beta)), -1)
+    n_c = np.stack((-e_c[:, 1], e_c[:, 0]), -1)
+    e_h = np.stack((np.cos(psi), np.sin(psi)), -1)
+    n_h = np.stack((-e_h[:, 1], e_h[:, 0]), -1)
+    yaw = np.where(veh, v * np.sin(beta) / l_r, 0.0)
+    d_n = nom[:, 1] * steer_max
+    t = 0.5 * np.tan(d_n)
+    gg = t / np.sqrt(1 + t * t)
+    dg = 0.5 / np.cos(d_n) ** 2 * (1 + t * t) ** -1.5
+    lat = np.where(veh, v * v / l_r, 0.0)
+    steer_col = np.where(veh[:, None], (lat * dg * steer_max)[:, None] * n_c, 0.0)
+    j_cols = np.stack((half[:, None] * e_c, steer_col), -1)  # (A, 2, 2)
+    k_base = mid[:, None] * e_c + np.where(veh[:, None], (lat * (gg - dg * d_n))[:, None] * n_c, 0.0)
+    centres = scene.pos_m[act][:, None, :] + off[..., None] * e_h[:, None, :]  # (A, Dm, 2)
+    c_vel = v[:, None, None] * e_c[:, None, :] + (off * yaw[:, None])[..., None] * n_h[:, None, :]
+    k_disc = k_base[:, None, :] - (off * yaw[:, None] ** 2)[..., None] * e_h[:, None, :]
+    # Neighbours: up to max_neighbours other active agents within range, nearest first (stable).
+    rng = np.where(veh, cfg.range_vehicle_m, cfg.range_robot_m)
+    dist = np.hypot(*(scene.pos_m[None, :, :] - scene.pos_m[act][:, None, :]).transpose(2, 0, 1))  # (A, N)
+    ok = scene.active[None, :] & (dist < rng[:, None])
+    ok[np.arange(len(act)), act] = False
+    kmax = min(cfg.max_neighbours, scene.n)
+    order = np.argsort(np.where(ok, dist, np.inf), axis=1, kind="stable")[:, :kmax]  # (A, K)
+    nb_ok = np.take_along_axis(ok, order, 1)
+    # Neighbour discs (A, K, Dm) from the scene's disc table, owner-major like _neighbour_discs.
+    d = scene.discs
+    first = np.searchsorted(d["owner"], np.arange(scene.n))
+    count = np.bincount(d["owner"], minlength=scene.n)
+    slot_k = np.arange(dm)[None, None]
+    o_ok = nb_ok[..., None] & (slot_k < count[order][..., None])
+    o_ix = np.where(o_ok, first[order][..., None] + slot_k, 0)
+    o_c, o_v, o_r = d["centre"][o_ix], d["velocity"][o_ix], d["radius"][o_ix]  # (A, K, Dm, ...)
+    # Pairs (A, Dm_ego, K * Dm): the same order as build_problem's (ego disc major).
+    o_c, o_v, o_r = o_c.reshape(len(act), -1, 2), o_v.reshape(len(act), -1, 2), o_r.reshape(len(act), -1)
+    pair_ok = ego_ok[:, :, None] & o_ok.reshape(len(act), 1, -1)
+    dp = centres[:, :, None, :] - o_c[:, None]
+    dv = c_vel[:, :, None, :] - o_v[:, None]
+    big_d = rad[:, None, None] + o_r[:, None, :] + cfg.margin_m
+    h = (dp * dp).sum(-1) - big_d**2
+    h_dot = 2 * (dp * dv).sum(-1)
+    rows = 2 * np.einsum("aemi,aij->aemj", dp, j_cols)
+    rhs = -2 * (dv * dv).sum(-1) - 2 * (dp * k_disc[:, :, None, :]).sum(-1) - (g1 + g2) * h_dot - g1 * g2 * h
+    n_pairs = rows.shape[1] * rows.shape[2]
+    flat_ok = pair_ok.reshape(len(act), n_pairs)
+    flat_h = np.where(flat_ok, h.reshape(len(act), n_pairs), np.inf)
+    rank = np.argsort(flat_h, axis=1, kind="stable")
+    keep_flags = np.zeros_like(flat_ok)
+    np.put_along_axis(keep_flags, rank[:, : cfg.max_rows], True, 1)
+    keep_flags &= flat_ok
+    rows = rows.reshape(len(act), n_pairs, 2)
+    rhs = rhs.reshape(len(act), n_pairs)
+    pe = np.repeat(np.arange(dm), n_pairs // dm)
+    pm = np.tile(np.arange(n_pairs // dm), dm)
+    meta = np.stack(
+        (
+            np.repeat(order, dm, axis=1)[:, pm],
+            np.broadcast_to(pe, rows.shape[:2]),
+            np.tile(np.arange(dm), kmax)[pm][None].repeat(len(act), 0),
+        ),
+        -1,
+    )  # (A, P, 3)
+    # Road rows (vehicles): per ego disc, top then bottom (build_problem's order).
+    sign = np.tile(np.array([-1.0, 1.0]), dm)  # (2 Dm,)
+    edge = (ROAD_EDGE_Y_M - rad)[:, None]
+    y, yd, ky = (np.repeat(x[..., 1], 2, axis=1) for x in (centres, c_vel, k_disc))  # (A, 2 Dm)
+    road_rows = sign[None, :, None] * j_cols[:, 1][:, None, :]
+    road_rhs = -sign * ky - (g1 + g2) * sign * yd - g1 * g2 * (edge + sign * y)
+    road_ok = veh[:, None] & np.repeat(ego_ok, 2, axis=1)
+    road_meta = np.stack(
+        np.broadcast_arrays(np.where(sign < 0, -1, -2)[None], (np.arange(2 * dm) // 2)[None], np.zeros((1, 1), int)), -1
+    )
+    all_rows = np.concatenate((rows, road_rows), 1)
+    all_rhs = np.concatenate((rhs, road_rhs), 1)
+    all_ok = np.concatenate((keep_flags, road_ok), 1)
+    all_meta = np.concatenate((meta, np.broadcast_to(road_meta, (len(act), 2 * dm, 3))), 1).astype(int)
+    norm = np.sqrt((all_rows * all_rows).sum(-1))
+    scale = np.where(norm < 1e-9, 1.0, norm)
+    all_rows = all_rows / scale[..., None]
+    all_rhs = all_rhs / scale
+    out = {}
+    for a, i in enumerate(act):
+        sel = all_ok[a]
+        out[int(i)] = CBFProblem(
+            nom[a], all_rows[a, sel], all_rhs[a, sel], all_meta[a, sel], lo[a], hi[a], bool(veh[a])
+        )
+    return out
 
 
 @dataclass
@@ -456,6 +587,20 @@ class CBFFilter:
     def filter(self, scene: Scene, i: int, nominal: np.ndarray) -> CBFResult:
         """The filtered action of agent ``i`` of ``scene`` for a nominal action in normalised units."""
         return self.solve_problem(build_problem(scene, i, nominal, self.cfg), slot=i, scene=scene, i=i)
+
+    def filter_scene(self, scene: Scene, nominal: np.ndarray) -> dict[int, CBFResult]:
+        """Every active agent of ``scene`` at once: {slot: result} for (N, 2) nominal actions.
+
+        The same decisions as ``filter`` per agent; the rows are built vectorised over the scene
+        (``build_problems``), and each result's ``build_ms`` is its share of that time."""
+        t0 = time.perf_counter()
+        problems = build_problems(scene, nominal, self.cfg)
+        share = 1e3 * (time.perf_counter() - t0) / max(len(problems), 1)
+        out = {}
+        for i, p in problems.items():
+            r = self.solve_problem(p, slot=i, scene=scene, i=i)
+            out[i] = replace(r, build_ms=share)
+        return out
 
 
 def _to_phys(u: np.ndarray, p: CBFProblem, scene: Scene | None, i: int) -> np.ndarray:

@@ -64,9 +64,8 @@ class CBFShield:
             scene = scene_from_state(batch, state, b, self.sim_cfg)
             filt = self.filters.setdefault(b, CBFFilter(self.cbf_cfg))
             nom_b = norm[b].double().numpy()
-            for i in np.nonzero(scene.active)[0]:
-                r = filt.filter(scene, int(i), nom_b[i])
-                self.last[(b, int(i))] = r
+            for i, r in filt.filter_scene(scene, nom_b).items():
+                self.last[(b, i)] = r
                 out[b, i] = torch.as_tensor(r.action, dtype=out.dtype)
                 s = self.stats
                 s.decisions += 1

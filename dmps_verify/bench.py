@@ -230,9 +230,12 @@ def bench_safety(
     - ``dmps``: one agent's correction (forward-mode dC/da through the H = 10 unroll);
       ``dmps_scene`` corrects all 25 agents of a scene in one call.
     - ``cbf_osqp``: building the QP and solving it with the per-agent OSQP instance, warm-started
-      from that agent's previous step (as in the closed-loop shield); ``cbf_osqp_solve`` is the
-      solve alone. Decisions whose box-clipped nominal action already meets every row skip OSQP
-      (exact; their share is ``settings.cbf_shortcut_share``). ``cbf_cvxpy``: the same QPs through cvxpy (HiGHS).
+      from that agent's previous step (as in the closed-loop shield). The rows of a scene are built
+      in one vectorised call (``CBFFilter.filter_scene``); a decision counts its share of that
+      (``cbf_osqp_scene`` is the whole scene). ``cbf_osqp_solve`` is the solve alone. Decisions
+      whose box-clipped nominal action already meets every row skip OSQP (exact; their share is
+      ``settings.cbf_shortcut_share``): ``cbf_osqp_clip`` are those, ``cbf_osqp_qp`` the ones
+      that call OSQP. ``cbf_cvxpy``: the same QPs through cvxpy (HiGHS).
     - ``nmpc_*``: ``nmpc_agents`` agents (half vehicles, half robots, those with the nearest
       neighbour) over the consecutive steps, obstacles at constant velocity. Cold: IPOPT from
       holding the nominal action. Warm: from the previous step's solution and multipliers, shifted.
@@ -251,7 +254,17 @@ def bench_safety(
     env0, obs0, _ = states[0]
     mask = (env0.stepper.high > env0.stepper.low).float()
     model, model_source = _dmps_model(obs0.shape[-1])
-    lat: dict[str, list[float]] = {k: [] for k in ("dmps", "dmps_scene", "cbf_osqp", "cbf_osqp_solve", "cbf_cvxpy")}
+    keys = (
+        "dmps",
+        "dmps_scene",
+        "cbf_osqp",
+        "cbf_osqp_solve",
+        "cbf_osqp_qp",
+        "cbf_osqp_clip",
+        "cbf_osqp_scene",
+        "cbf_cvxpy",
+    )
+    lat: dict[str, list[float]] = {k: [] for k in keys}
     filters = {b: CBFFilter() for b in range(n_scenes)}
     problems, scenes = [], []
     shortcut = 0
@@ -268,10 +281,16 @@ def bench_safety(
                 t0 = time.perf_counter()
                 correct(model, obs[b : b + 1, i : i + 1], nom[b : b + 1, i : i + 1], mask[i : i + 1])
                 lat["dmps"].append(time.perf_counter() - t0)
-                t0 = time.perf_counter()
-                r = filters[b].filter(scene, i, nom[b, i].double().numpy())
-                lat["cbf_osqp"].append(time.perf_counter() - t0)
+            # The CBF rows of the whole scene are built in one vectorised call; a decision's time is
+            # its share of that plus its own solve (filter_scene's build_ms + solve_ms).
+            t0 = time.perf_counter()
+            results = filters[b].filter_scene(scene, nom[b].double().numpy())
+            scene_s = time.perf_counter() - t0
+            lat["cbf_osqp_scene"].append(scene_s)
+            for i, r in results.items():
+                lat["cbf_osqp"].append((r.build_ms + r.solve_ms) * 1e-3)
                 lat["cbf_osqp_solve"].append(r.solve_ms * 1e-3)
+                (lat["cbf_osqp_qp"] if r.iterations else lat["cbf_osqp_clip"]).append((r.build_ms + r.solve_ms) * 1e-3)
                 shortcut += r.iterations == 0
                 if len(problems) < cvxpy_cases:
                     problems.append(build_problem(scene, i, nom[b, i].double().numpy()))

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controllers.cbf import CBFConfig, CBFFilter, build_problem, solve_cvxpy
+from controllers.cbf import CBFConfig, CBFFilter, build_problem, build_problems, solve_cvxpy
 from controllers.scene import Scene, disc_cover, scene_from_agents
 from sim.config import SimConfig
 
@@ -161,3 +161,47 @@ def test_cbf_shield_runs_in_the_simulator():
     stats = ctrl.stats.as_dict()
     assert stats["decisions"] > 100
     assert res.metrics["collision_rate"]["value"] == 0.0
+
+
+def _same_problem(p, q):
+    assert p.is_vehicle == q.is_vehicle
+    assert p.A.shape == q.A.shape and (p.row_meta == q.row_meta).all()
+    np.testing.assert_allclose(p.A, q.A, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(p.b, q.b, rtol=1e-12, atol=1e-9)
+    np.testing.assert_array_equal(p.nominal, q.nominal)
+    np.testing.assert_allclose(p.u_lo, q.u_lo, atol=1e-12)
+    np.testing.assert_allclose(p.u_hi, q.u_hi, atol=1e-12)
+
+
+@settings(max_examples=150, deadline=None)
+@given(scenes(), st.integers(0, 2**31 - 1))
+def test_scene_builder_equals_per_agent_builder(case, seed):
+    """build_problems (vectorised over a scene) gives every agent the rows build_problem gives it."""
+    scene, _ = case
+    nominal = np.random.default_rng(seed).uniform(-1, 1, (scene.n, 2))
+    many = build_problems(scene, nominal)
+    assert sorted(many) == list(range(scene.n))
+    for i, p in many.items():
+        _same_problem(p, build_problem(scene, i, nominal[i]))
+
+
+def test_scene_builder_on_dense_traffic():
+    from controllers.scene import scene_from_state
+    from controllers.scripted import scripted_action
+    from sim.env import IntersectionEnv
+    from sim.scenario import generate
+    from sim.spaces import normalize_action
+
+    env = IntersectionEnv(CFG)
+    env.reset([generate("dense", 7)])
+    checked = 0
+    for t in range(80):
+        phys = scripted_action(env.batch, env.state, CFG)
+        if t % 20 == 19:
+            scene = scene_from_state(env.batch, env.state, 0, CFG)
+            nominal = normalize_action(phys, env.stepper.low, env.stepper.high)[0].double().numpy()
+            for i, p in build_problems(scene, nominal).items():
+                _same_problem(p, build_problem(scene, i, nominal[i]))
+                checked += 1
+        env.step(phys)
+    assert checked > 20
