@@ -67,7 +67,11 @@ class TrainArgs:
     max_grad_norm: float = 0.5
     hidden: int = 128
     log_std_init: float = -1.2
-    """Initial log standard deviation of the Gaussian actors' acceleration, normalised units."""
+    """Initial log standard deviation of the vehicles' acceleration, normalised units."""
+    robot_log_std_init: float = -0.5
+    """Initial log std of the robots' acceleration. Per-step noise on an acceleration averages out
+    in the speed: at -1.2 (0.3 m/s^2) a robot never tried slowing down enough to let another pass,
+    and trained robots ignored crossing conflicts (docs/RESULTS.md)."""
     steer_log_std_init: float = -2.0
     """Initial log std of the vehicles' steering. Steering noise is integrated twice (heading, then
     position), so at speed a wide steering distribution drives vehicles off the road and teaches
@@ -147,7 +151,7 @@ class Agents(nn.Module):
             self.actor_v = GaussianActor(
                 obs_dim, 2, args.hidden, (args.log_std_init, args.steer_log_std_init), (zero_accel_norm, 0.0)
             )
-            self.actor_r = GaussianActor(obs_dim, 1, args.hidden, args.log_std_init)
+            self.actor_r = GaussianActor(obs_dim, 1, args.hidden, args.robot_log_std_init)
         self.critic_v = Critic(obs_dim, g, args.hidden)
         self.critic_r = Critic(obs_dim, g, args.hidden)
         self.vnorm_v, self.vnorm_r = ValueNorm(), ValueNorm()

@@ -60,6 +60,11 @@ class RewardConfig:
     It is potential-based shaping (Ng et al., 1999) with potential ``progress * s / L``, so it does
     not change which policies are optimal; it tells an agent early that driving on pays. Without it
     the policies we trained learned to stop near the entries (docs/RESULTS.md)."""
+    lane_keeping: float = 1.0
+    """Vehicles only, also potential-based shaping: potential ``-lane_keeping * |d| / lane width``
+    with d the lateral offset from the centre line of the entry lane, so a step towards the centre
+    earns what a step away from it costs. Without it trained vehicles drifted into the opposing
+    lanes and stopped nose to nose in the middle of the intersection (docs/RESULTS.md)."""
     time_per_step: float = 0.01
     """Penalty per active step."""
     comfort: float = 0.05

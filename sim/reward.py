@@ -5,6 +5,8 @@
 - r_goal = w_goal on the step the agent reaches its goal; logged as ``goal``. Its dense part,
   logged as ``progress``, is w_progress * (s_t+1 - s_t) / L: potential-based shaping with the
   fraction of the route done as the potential.
+- Lane keeping (vehicles), logged as ``lane``: w_lane * (|d_t| - |d_t+1|) / lane width, with d the
+  lateral offset from the entry lane's centre line; potential-based shaping like ``progress``.
 - r_time = -w_time on every active step.
 - r_comfort = -w_comfort * sum_c ((a_t,c - a_{t-1},c) / 2)^2 in normalised action units
   (a jerk penalty: the change of the command over one step, scaled so that a full swing is 1).
@@ -19,7 +21,7 @@ import torch
 
 from sim.config import RewardConfig
 
-TERMS = ("goal", "progress", "time", "comfort", "proximity", "collision", "offroad")
+TERMS = ("goal", "progress", "lane", "time", "comfort", "proximity", "collision", "offroad")
 
 
 def pair_weights(is_vehicle: torch.Tensor, cfg: RewardConfig, dtype) -> tuple[torch.Tensor, torch.Tensor]:
@@ -44,6 +46,7 @@ def reward_terms(
     collided: torch.Tensor,
     offroad: torch.Tensor,
     progress_frac: torch.Tensor | None = None,
+    lane_gain: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Per-agent terms, each (B, N); zero for agents that were not active this step.
 
@@ -54,6 +57,8 @@ def reward_terms(
         weights, safe_m: (N, N) from ``pair_weights``.
         finished, collided, offroad: (B, N) events of this step.
         progress_frac: (B, N) fraction of the route covered in this step (zero if not given).
+        lane_gain: (B, N) decrease of |lateral offset| / lane width in this step (vehicles; zero
+            for robots and if not given).
     """
     dtype = pair_sd.dtype
     act = active.to(dtype)
@@ -63,6 +68,7 @@ def reward_terms(
     return {
         "goal": cfg.goal * finished.to(dtype),
         "progress": cfg.progress * (progress_frac * act if progress_frac is not None else torch.zeros_like(act)),
+        "lane": cfg.lane_keeping * (lane_gain * act if lane_gain is not None else torch.zeros_like(act)),
         "time": -cfg.time_per_step * act,
         "comfort": -cfg.comfort * jerk * act,
         "proximity": -cfg.proximity * closeness * act,

@@ -24,7 +24,7 @@ import torch
 from sim.config import SimConfig
 from sim.dynamics import path_pose, path_step, vehicle_step
 from sim.geometry import box_corners, boxes_overlap, pairwise_signed_distance
-from sim.map import ROAD_EDGE_Y_M
+from sim.map import LANE_WIDTH_M, ROAD_EDGE_Y_M
 from sim.reward import pair_weights, reward_terms
 from sim.safety import cost_from_distances
 from sim.spaces import normalize_action, slot_action_bounds
@@ -167,6 +167,12 @@ class Stepper:
         s_new = torch.where(acted, s_new, state.s_m)
         accel = torch.where(acted, (speed_new - state.speed_mps) / dt, state.accel_mps2)
 
+        def lane_offset(p: torch.Tensor) -> torch.Tensor:
+            """|lateral offset| from the entry lane's centre line (vehicles' routes are straight)."""
+            rel = p - batch.entry_xy_m
+            unit = batch.route_unit
+            return (unit[..., 0] * rel[..., 1] - unit[..., 1] * rel[..., 0]).abs()
+
         # 3. events
         sd = self.pairwise(pos, heading, batch.half_extent_m)  # (B, N, N)
         both = acted[:, :, None] & acted[:, None, :]
@@ -198,6 +204,7 @@ class Stepper:
             collided,
             offroad,
             (s_new - state.s_m) / batch.route_length_m,
+            torch.where(iv, (lane_offset(state.pos_m) - lane_offset(pos)) / LANE_WIDTH_M, 0.0),
         )
 
         # Episode statistics (vehicles: energy and jerk).
