@@ -146,3 +146,32 @@ def test_episode_ends_and_freezes():
         res = env.step(scripted_action(env.batch, env.state, env.cfg), observe=False)
     assert bool(res.done[0]) and int(env.state.step[0]) == 20
     assert not res.acted.any() and math.isclose(float(res.reward.abs().sum()), 0.0)
+
+
+def test_lane_keeping_term_rewards_steering_back_to_the_lane_centre():
+    """The lane term is potential-based: a step towards the centre line earns what a step away from
+    it costs, and robots never get it."""
+    scen = Scenario((AgentSpec("vehicle", 0.0, 0, 1, 10.0), AgentSpec("robot", 0.0, 0, 1, 1.0)))
+    env = IntersectionEnv(SimConfig(lidar_beams=0), n_vehicles=1, n_robots=1, dtype=D)
+    w = env.cfg.reward.lane_keeping
+    env.reset([scen])
+    left = torch.tensor([[[0.0, 0.3], [0.0, 0.0]]], dtype=D)
+    total = 0.0
+    for _ in range(5):
+        r = env.step(left)
+        total += float(r.terms["lane"][0, 0])
+        assert float(r.terms["lane"][0, 1]) == 0.0
+    # Straight entry: the offset after the turn-in, measured from the lane's centre line.
+    rel = env.state.pos_m[0, 0] - env.batch.entry_xy_m[0, 0]
+    unit = env.batch.route_unit[0, 0]
+    offset = float(unit[0] * rel[1] - unit[1] * rel[0])
+    assert offset > 0.05
+    assert total == pytest.approx(-w * offset / 3.5, rel=1e-9)
+    # Steering back: once the heading points at the centre line the term pays; over the whole
+    # manoeuvre it telescopes to minus the final |offset|.
+    back = torch.tensor([[[0.0, -0.3], [0.0, 0.0]]], dtype=D)
+    gains = [float(env.step(back).terms["lane"][0, 0]) for _ in range(8)]
+    assert max(gains) > 0.0
+    rel = env.state.pos_m[0, 0] - env.batch.entry_xy_m[0, 0]
+    final = abs(float(unit[0] * rel[1] - unit[1] * rel[0]))
+    assert total + sum(gains) == pytest.approx(-w * final / 3.5, rel=1e-9)
