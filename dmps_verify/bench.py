@@ -181,7 +181,7 @@ def bench_dmps(shipped_latent: int = 64, shipped_hidden: int = 64, repeats: int 
     return out
 
 
-def _safety_states(n_scenes: int, warmup_steps: int, steps: int, first_seed: int = 2000):
+def _safety_states(n_scenes: int, warmup_steps: int, steps: int, first_seed: int = 2000, cfg: SimConfig | None = None):
     """Consecutive states of ``n_scenes`` dense scenes (seeds from ``first_seed``) under the
     scripted controller.
 
@@ -191,7 +191,7 @@ def _safety_states(n_scenes: int, warmup_steps: int, steps: int, first_seed: int
     from controllers.scripted import scripted_action
     from sim.spaces import normalize_action
 
-    cfg = SimConfig()
+    cfg = cfg or SimConfig()
     env = IntersectionEnv(cfg)
     obs = env.reset([generate("dense", first_seed + s) for s in range(n_scenes)])
     for t in range(warmup_steps + steps):
@@ -201,21 +201,25 @@ def _safety_states(n_scenes: int, warmup_steps: int, steps: int, first_seed: int
         obs = env.step(phys).obs
 
 
-def _dmps_model(obs_dim: int):
-    """The shipped DMPS model when there is one, else an untrained one of the shipped size (the
-    latency does not depend on the weights)."""
+def _dmps_model():
+    """(model, description, sim config of its observations): the shipped DMPS model when there is
+    one, else an untrained one of the shipped size (the latency does not depend on the weights)."""
     from controllers.dmps import DMPSConfig, DMPSModel
     from dmps_verify.checkpoint import CheckpointError
     from dmps_verify.policies import default_policy
+    from sim.spaces import obs_dim
 
     try:
         pol = default_policy()
-        if pol.agents.dmps_cfg.obs_dim == obs_dim:
-            return pol.agents.dmps, "shipped dmps checkpoint"
+        return pol.agents.dmps, "shipped dmps checkpoint", pol.cfg
     except CheckpointError:
-        pass
-    torch.manual_seed(0)
-    return DMPSModel(DMPSConfig(obs_dim=obs_dim)), "untrained model of the shipped size (no shipped checkpoint)"
+        cfg = SimConfig()
+        torch.manual_seed(0)
+        return (
+            DMPSModel(DMPSConfig(obs_dim=obs_dim(cfg))),
+            "untrained model of the shipped size (no shipped checkpoint)",
+            cfg,
+        )
 
 
 def bench_safety(
@@ -250,10 +254,10 @@ def bench_safety(
 
     torch.set_num_threads(1)
     say = progress or (lambda msg: None)
-    states = list(_safety_states(n_scenes, 60, steps))
+    model, model_source, sim_cfg = _dmps_model()
+    states = list(_safety_states(n_scenes, 60, steps, cfg=sim_cfg))
     env0, obs0, _ = states[0]
     mask = (env0.stepper.high > env0.stepper.low).float()
-    model, model_source = _dmps_model(obs0.shape[-1])
     keys = (
         "dmps",
         "dmps_scene",
