@@ -54,15 +54,12 @@ class RewardConfig:
 
     goal: float = 10.0
     """Sparse reward on reaching the goal."""
-    progress: float = 20.0
+    progress: float = 5.0
     """Dense part of r_goal: this weight times the fraction of the route covered in the step.
 
     It is potential-based shaping (Ng et al., 1999) with potential ``progress * s / L``, so it does
     not change which policies are optimal; it tells an agent early that driving on pays. Without it
-    the policies we trained learned to stop near the entries (docs/RESULTS.md). At 5 a vehicle at
-    10 m/s earned 0.04 per step, less than the vehicle-robot proximity penalty of passing one robot
-    at 1.5 m (0.1 per step), and with the goal beyond the discount horizon (gamma 0.99: about 10 s)
-    trained vehicles crept through the crossings and timed out."""
+    the policies we trained learned to stop near the entries (docs/RESULTS.md)."""
     lane_keeping: float = 1.0
     """Vehicles only, also potential-based shaping: potential ``-lane_keeping * |d| / lane width``
     with d the lateral offset from the centre line of the entry lane, so a step towards the centre
