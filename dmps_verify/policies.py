@@ -85,7 +85,14 @@ def load_policy(directory: str | Path, name: str = "final") -> LoadedPolicy:
             f"{directory}/{name}: weights do not fit the recorded config ({exc})"
         ) from None
     agents.eval()
-    cfg = sim_config_for(spec, SimConfig(lidar_beams=args.lidar_beams, encounter_features=args.encounter_features))
+    cfg = sim_config_for(
+        spec,
+        SimConfig(
+            lidar_beams=args.lidar_beams,
+            encounter_features=args.encounter_features,
+            safety_cost="closing" if args.held_cost == "closing" else "separation",
+        ),
+    )
     return LoadedPolicy(args.variant, args, agents, cfg, info["n_vehicles"])
 
 

@@ -105,8 +105,10 @@ class TrainArgs:
     """The critic learns this multiple of the simulator's safety cost (a larger scale moves its
     softplus output off the flat part near zero, where dC/da is damped)."""
     held_cost: str = "all"
-    """Agents the held-action cost counts: ``all`` (the simulator's safety cost) or ``ahead``
-    (only those whose centre is in front of the agent: an experiment, docs/RESULTS.md)."""
+    """The DMPS critic's ground truth: ``all`` (the separation cost of ``sim.safety``), ``ahead``
+    (held-action targets count only agents whose centre is in front: an experiment,
+    docs/RESULTS.md) or ``closing`` (``sim.safety``'s closing-weighted cost, for the held-action
+    targets and the rollout targets alike)."""
     held_coef: float = 1.0
     """Weight of the held-action critic loss (``controllers.dmps.held_action_loss``)."""
     fixed_push: float = 0.5
@@ -125,6 +127,8 @@ class TrainArgs:
         for name in ("steps", "num_envs", "rollout_len", "epochs", "minibatches", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainArgs.{name} must be >= 1")
+        if self.held_cost not in ("all", "ahead", "closing"):
+            raise ValueError(f"TrainArgs.held_cost must be 'all', 'ahead' or 'closing', got {self.held_cost!r}")
         spec = variant_spec(self.variant)
         if spec.uses_dmps_model and self.rollout_len < spec.horizon + 2:
             raise ValueError(
@@ -197,7 +201,12 @@ class Trainer:
         self.args = args
         self.spec = variant_spec(args.variant)
         self.cfg = sim_config_for(
-            self.spec, SimConfig(lidar_beams=args.lidar_beams, encounter_features=args.encounter_features)
+            self.spec,
+            SimConfig(
+                lidar_beams=args.lidar_beams,
+                encounter_features=args.encounter_features,
+                safety_cost="closing" if args.held_cost == "closing" else "separation",
+            ),
         )
         torch.manual_seed(args.seed)
         self.gen = torch.Generator().manual_seed(args.seed)
@@ -376,6 +385,7 @@ class Trainer:
         half = self.env.batch.half_extent_m
         w_all, d_all = pair_weights(self.env.is_vehicle, self.cfg.reward, pos.dtype)
         w, d_safe = w_all[i], d_all[i]  # (S, N)
+        v_ref = torch.where(veh, 0.5 * vc.speed_max_mps, 0.5 * rc.speed_max_mps)  # (S,) as sim.safety
         slots = torch.arange(self.env.n_slots)
         target = torch.zeros(n_s, k_n, h)
         valid = torch.zeros(n_s, k_n, h, dtype=torch.bool)
@@ -395,12 +405,15 @@ class Trainer:
             same_ep = snap["episode"][tk, b] == snap["episode"][t, b]
             others = snap["active"][tk, b] & (slots[None] != i[:, None])  # (S, N)
             others = others & (ok_t & same_ep)[:, None]
+            e_ego = torch.stack((torch.cos(hd), torch.sin(hd)), -1)  # (S, K, 2)
+            rel = snap["pos"][tk, b][:, None] - pos[:, :, None]  # (S, K, N, 2)
             if args.held_cost == "ahead":  # only agents whose centre is in front of the ego's
-                e_ego = torch.stack((torch.cos(hd), torch.sin(hd)), -1)  # (S, K, 2)
-                rel = snap["pos"][tk, b][:, None] - pos[:, :, None]  # (S, K, N, 2)
-                front = (rel * e_ego[:, :, None]).sum(-1) >= 0.0
+                front = ((rel * e_ego[:, :, None]).sum(-1) >= 0.0).float()
+            elif args.held_cost == "closing":  # sim.safety's kappa with the held motion
+                toward = v[..., None] * (rel * e_ego[:, :, None]).sum(-1) / rel.norm(dim=-1).clamp_min(1e-6)
+                front = (toward / v_ref[:, None, None]).clamp(0.0, 1.0)
             else:
-                front = torch.ones(n_s, k_n, self.env.n_slots, dtype=torch.bool)
+                front = torch.ones(n_s, k_n, self.env.n_slots)
             sd = signed_distance(
                 pos[:, :, None],
                 hd[:, :, None],
@@ -409,7 +422,7 @@ class Trainer:
                 snap["heading"][tk, b][:, None],
                 half[None, None],
             )  # (S, K, N)
-            cost = torch.where(others[:, None] & front, w[:, None] * torch.relu(1.0 - sd / d_safe[:, None]), 0.0)
+            cost = torch.where(others[:, None], front * w[:, None] * torch.relu(1.0 - sd / d_safe[:, None]), 0.0)
             target[..., k - 1] = cost.amax(-1) * args.dmps_cost_scale
             valid[..., k - 1] = (ok_t & same_ep)[:, None].expand(-1, k_n)
         obs = torch.stack(r.obs)[t, b, i]

@@ -130,6 +130,9 @@ class SimConfig:
     """Length of the object list of nearest agents in the observation."""
     object_range_m: float = 30.0
     """Agents farther than this are left out of the object list, m."""
+    safety_cost: str = "separation"
+    """The ground-truth safety cost the step reports (``sim.safety``): ``separation`` or
+    ``closing`` (each pair weighed by how fast the agent moves towards the other)."""
     encounter_features: bool = True
     """Append the encounter features of ``sim.spaces.ENCOUNTER_FEATURES`` to each object of the list
     (near-field closeness, time to and clearance at the closest approach under constant velocity).
@@ -147,6 +150,8 @@ class SimConfig:
             raise ValueError("SimConfig.lidar_beams must be >= 0")
         if self.k_nearest < 0:
             raise ValueError("SimConfig.k_nearest must be >= 0")
+        if self.safety_cost not in ("separation", "closing"):
+            raise ValueError(f"SimConfig.safety_cost must be 'separation' or 'closing', got {self.safety_cost!r}")
 
     @property
     def max_steps(self) -> int:

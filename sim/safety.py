@@ -7,6 +7,14 @@ footprints and the pair-type weights and safe distances of ``sim.reward.pair_wei
 
 It is 0 when every partner is beyond its safe distance, w_ij when the footprints touch, and
 larger on overlap. Vehicle-robot pairs weigh most (asymmetric vulnerability).
+
+The ``closing`` variant weighs each pair by how fast agent i itself moves towards j,
+
+    kappa_ij = clip(v_i . (p_j - p_i) / |p_j - p_i| / v_ref,i, 0, 1),   v_ref,i = half its top speed,
+
+so a partner behind (a follower) or beside costs nothing, and braking or turning away never raises
+the cost. With the others' motion held fixed (how DMPS's targets are made), the plain separation
+cost rewards running away from followers; this one points the correction at what lies ahead.
 """
 
 from __future__ import annotations
@@ -36,3 +44,11 @@ def safety_cost(
 def cost_from_distances(sd: torch.Tensor, both: torch.Tensor, w: torch.Tensor, d_safe: torch.Tensor) -> torch.Tensor:
     """The cost from precomputed (B, N, N) signed distances and the mask of active pairs."""
     return torch.where(both, w * torch.relu(1.0 - sd / d_safe), 0.0).amax(-1)
+
+
+def closing_weights(pos_m: torch.Tensor, vel_mps: torch.Tensor, v_ref_mps: torch.Tensor) -> torch.Tensor:
+    """(B, N, N) kappa_ij of the module doc. pos_m, vel_mps: (B, N, 2); v_ref_mps: (N,)."""
+    rel = pos_m[:, None, :, :] - pos_m[:, :, None, :]  # (B, i, j, 2): from i to j
+    dist = rel.norm(dim=-1).clamp_min(1e-6)
+    toward = (vel_mps[:, :, None, :] * rel).sum(-1) / dist
+    return (toward / v_ref_mps[None, :, None]).clamp(0.0, 1.0)

@@ -26,7 +26,7 @@ from sim.dynamics import path_pose, path_step, vehicle_step
 from sim.geometry import box_corners, boxes_overlap, pairwise_signed_distance
 from sim.map import LANE_WIDTH_M, ROAD_EDGE_Y_M
 from sim.reward import pair_weights, reward_terms
-from sim.safety import cost_from_distances
+from sim.safety import closing_weights, cost_from_distances
 from sim.spaces import normalize_action, slot_action_bounds
 from sim.state import ACTIVE, COLLIDED, FINISHED, OFFROAD, WAITING, ScenarioBatch, SimState
 
@@ -77,6 +77,16 @@ class Stepper:
         self.pair_vr = ~self.pair_vv & ~self.pair_rr
         self.pairwise = pairwise_fn or pairwise_signed_distance
         self.n_vehicles = int(is_vehicle.sum())
+        vmax = torch.where(is_vehicle, cfg.vehicle.speed_max_mps, cfg.robot.speed_max_mps)
+        self.v_ref = (0.5 * vmax).to(dtype)
+
+    def _safety_cost(self, sd, both, pos, heading, speed) -> torch.Tensor:
+        """(B, N) the ground-truth safety cost of ``sim.safety`` after the step (``cfg.safety_cost``)."""
+        if self.cfg.safety_cost == "separation":
+            return cost_from_distances(sd, both, self.weights, self.safe_m)
+        vel = speed[..., None] * torch.stack((torch.cos(heading), torch.sin(heading)), -1)
+        kappa = closing_weights(pos, vel, self.v_ref)
+        return cost_from_distances(sd, both, self.weights * kappa, self.safe_m)
 
     def done(self, state: SimState) -> torch.Tensor:
         """(B,) the episode is over: time limit reached, or no agent waiting or active."""
@@ -256,6 +266,6 @@ class Stepper:
             min_pair_distance_m=min_sd,
             done=self.done(new),
             clipped=n_clipped,
-            safety_cost=cost_from_distances(sd, both, self.weights, self.safe_m),
+            safety_cost=self._safety_cost(sd, both, pos, heading, speed_new),
         )
         return new, info

@@ -100,3 +100,35 @@ def test_simulate_with_trained_policy_and_tampered_checkpoint(tmp_path):
     st = out / "final.safetensors"
     st.write_bytes(st.read_bytes()[:-100])
     assert main([*args, "--controller", "policy", "--checkpoint", str(out), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_closing_cost_counts_only_what_the_agent_moves_towards():
+    """sim.safety's closing weights, and the held-action targets built with them: on the same
+    samples never above the plain separation targets."""
+    import dataclasses
+
+    from sim.safety import closing_weights
+
+    pos = torch.tensor([[[0.0, 0.0], [5.0, 0.0], [-5.0, 0.0]]])
+    vel = torch.tensor([[[2.0, 0.0], [0.0, 0.0], [1.0, 0.0]]])
+    k = closing_weights(pos, vel, torch.tensor([1.0, 1.0, 2.0]))
+    assert float(k[0, 0, 1]) == 1.0  # towards the one ahead at twice v_ref: clipped to 1
+    assert float(k[0, 0, 2]) == 0.0  # away from the one behind
+    assert float(k[0, 1, 0]) == 0.0 and float(k[0, 1, 2]) == 0.0  # standing still
+    assert float(k[0, 2, 0]) == pytest.approx(0.5)  # the follower closes in at half its v_ref
+
+    args = TrainArgs(variant="dmps", steps=10**6, num_envs=4, rollout_len=14, held_samples=96, seed=3)
+    tr = Trainer(args)
+    tr.reset_all()
+    for _ in range(4):  # into traffic
+        roll = tr.rollout()
+    targets = {}
+    for mode in ("all", "closing"):
+        tr.args = dataclasses.replace(args, held_cost=mode)
+        tr.gen.manual_seed(11)
+        targets[mode] = tr.held_targets(roll)
+    obs, held, plain, valid = targets["all"]
+    _, held_c, closing, valid_c = targets["closing"]
+    assert torch.equal(held, held_c) and torch.equal(valid, valid_c)  # the same samples
+    assert (closing <= plain + 1e-6).all()
+    assert plain.max() > 0 and (closing < plain - 1e-6).any()
