@@ -104,11 +104,11 @@ class TrainArgs:
     dmps_cost_scale: float = 1.0
     """The critic learns this multiple of the simulator's safety cost (a larger scale moves its
     softplus output off the flat part near zero, where dC/da is damped)."""
-    held_cost: str = "all"
-    """The DMPS critic's ground truth: ``all`` (the separation cost of ``sim.safety``), ``ahead``
-    (held-action targets count only agents whose centre is in front: an experiment,
-    docs/RESULTS.md) or ``closing`` (``sim.safety``'s closing-weighted cost, for the held-action
-    targets and the rollout targets alike)."""
+    held_cost: str = "closing"
+    """The DMPS critic's ground truth: ``closing`` (``sim.safety``'s closing-weighted cost, for the
+    held-action targets and the rollout targets alike), ``all`` (the plain separation cost; with
+    it the actor's predicted-cost term pushed agents away from their followers: docs/RESULTS.md)
+    or ``ahead`` (held-action targets count only agents whose centre is in front: an experiment)."""
     held_coef: float = 1.0
     """Weight of the held-action critic loss (``controllers.dmps.held_action_loss``)."""
     fixed_push: float = 0.5
