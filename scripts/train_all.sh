@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# Trains every variant x seed into dmps_verify/models/<variant>/seed<k>/, PARALLEL runs at a time
+# Trains every variant x seed into $OUT_ROOT/<variant>/seed<k>/ (default OUT_ROOT: dmps_verify/models,
+# the shipped models), PARALLEL runs at a time
 # (default 2, one thread each: on this 2-core machine two single-thread runs give about twice the
 # agent-steps/s of one two-thread run), resuming whatever is already there (a run whose final
 # checkpoint has the budget is skipped). Safe to stop and start again. Each run's wall-clock time
 # is appended to runs/train_times.tsv and its log goes to runs/train_logs/<variant>_seed<k>.log.
 #   STEPS (default 2e7 agent-steps), SEEDS (default "0 1 2"), VARIANTS (default all six),
-#   PARALLEL (default 2), NUM_ENVS (default 32).
+#   PARALLEL (default 2), NUM_ENVS (default 32), OUT_ROOT (default dmps_verify/models).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export STEPS=${STEPS:-20000000}
@@ -13,11 +14,12 @@ SEEDS=${SEEDS:-"0 1 2"}
 VARIANTS=${VARIANTS:-"dmps vanilla rs am dmps-no-pred dmps-no-grad"}
 PARALLEL=${PARALLEL:-2}
 export NUM_ENVS=${NUM_ENVS:-32}
+export OUT_ROOT=${OUT_ROOT:-dmps_verify/models}
 mkdir -p runs/train_logs
 
 run_one() {
   local variant=$1 seed=$2
-  local out="dmps_verify/models/$variant/seed$seed"
+  local out="$OUT_ROOT/$variant/seed$seed"
   if [ -f "$out/final.json" ] && .venv/bin/python - "$out" "$STEPS" <<'PY'
 import json, sys
 info = json.load(open(f"{sys.argv[1]}/final.json"))["info"]
