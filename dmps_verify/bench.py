@@ -292,9 +292,10 @@ def bench_safety(
             scene_s = time.perf_counter() - t0
             lat["cbf_osqp_scene"].append(scene_s)
             for i, r in results.items():
-                lat["cbf_osqp"].append((r.build_ms + r.solve_ms) * 1e-3)
+                decision_s = (r.build_ms + r.solve_ms) * 1e-3
+                lat["cbf_osqp"].append(decision_s)
                 lat["cbf_osqp_solve"].append(r.solve_ms * 1e-3)
-                (lat["cbf_osqp_qp"] if r.iterations else lat["cbf_osqp_clip"]).append((r.build_ms + r.solve_ms) * 1e-3)
+                lat["cbf_osqp_qp" if r.iterations else "cbf_osqp_clip"].append(decision_s)
                 shortcut += r.iterations == 0
                 if len(problems) < cvxpy_cases:
                     problems.append(build_problem(scene, i, nom[b, i].double().numpy()))

@@ -349,6 +349,7 @@ class Trainer:
         from sim.dynamics import path_pose, path_step, vehicle_step
         from sim.geometry import signed_distance
         from sim.reward import pair_weights
+        from sim.safety import closing_factor
 
         args, h = self.args, self.spec.horizon
         snap = {k: torch.stack([sn[k] for sn in r.snaps]) for k in r.snaps[0]}  # (T+1, B, N, ...)
@@ -408,12 +409,11 @@ class Trainer:
             e_ego = torch.stack((torch.cos(hd), torch.sin(hd)), -1)  # (S, K, 2)
             rel = snap["pos"][tk, b][:, None] - pos[:, :, None]  # (S, K, N, 2)
             if args.held_cost == "ahead":  # only agents whose centre is in front of the ego's
-                front = ((rel * e_ego[:, :, None]).sum(-1) >= 0.0).float()
+                pair_w = ((rel * e_ego[:, :, None]).sum(-1) >= 0.0).float()
             elif args.held_cost == "closing":  # sim.safety's kappa with the held motion
-                toward = v[..., None] * (rel * e_ego[:, :, None]).sum(-1) / rel.norm(dim=-1).clamp_min(1e-6)
-                front = (toward / v_ref[:, None, None]).clamp(0.0, 1.0)
+                pair_w = closing_factor(rel, (v[..., None] * e_ego)[:, :, None], v_ref[:, None, None])
             else:
-                front = torch.ones(n_s, k_n, self.env.n_slots)
+                pair_w = torch.ones(n_s, k_n, self.env.n_slots)
             sd = signed_distance(
                 pos[:, :, None],
                 hd[:, :, None],
@@ -422,7 +422,7 @@ class Trainer:
                 snap["heading"][tk, b][:, None],
                 half[None, None],
             )  # (S, K, N)
-            cost = torch.where(others[:, None], front * w[:, None] * torch.relu(1.0 - sd / d_safe[:, None]), 0.0)
+            cost = torch.where(others[:, None], pair_w * w[:, None] * torch.relu(1.0 - sd / d_safe[:, None]), 0.0)
             target[..., k - 1] = cost.amax(-1) * args.dmps_cost_scale
             valid[..., k - 1] = (ok_t & same_ep)[:, None].expand(-1, k_n)
         obs = torch.stack(r.obs)[t, b, i]

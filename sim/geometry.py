@@ -180,3 +180,10 @@ def ray_box_distance(
     t_exit = torch.minimum(mid_x + rad_x, mid_y + rad_y)
     hit = (t_enter <= t_exit) & (t_enter > 0.0)
     return torch.where(hit, t_enter, math.inf)
+
+
+def lateral_offset(pos_m: torch.Tensor, origin_m: torch.Tensor, unit: torch.Tensor) -> torch.Tensor:
+    """Signed offset of ``pos_m`` from the line through ``origin_m`` along ``unit`` (positive to its
+    left), all (..., 2)."""
+    rel = pos_m - origin_m
+    return unit[..., 0] * rel[..., 1] - unit[..., 1] * rel[..., 0]

@@ -46,9 +46,14 @@ def cost_from_distances(sd: torch.Tensor, both: torch.Tensor, w: torch.Tensor, d
     return torch.where(both, w * torch.relu(1.0 - sd / d_safe), 0.0).amax(-1)
 
 
+def closing_factor(rel_m: torch.Tensor, vel_mps: torch.Tensor, v_ref_mps: torch.Tensor) -> torch.Tensor:
+    """kappa of the module doc for the other at ``rel_m`` (..., 2) from an agent moving at ``vel_mps``
+    (broadcastable to rel_m), with ``v_ref_mps`` broadcastable to the result."""
+    toward = (vel_mps * rel_m).sum(-1) / rel_m.norm(dim=-1).clamp_min(1e-6)
+    return (toward / v_ref_mps).clamp(0.0, 1.0)
+
+
 def closing_weights(pos_m: torch.Tensor, vel_mps: torch.Tensor, v_ref_mps: torch.Tensor) -> torch.Tensor:
     """(B, N, N) kappa_ij of the module doc. pos_m, vel_mps: (B, N, 2); v_ref_mps: (N,)."""
     rel = pos_m[:, None, :, :] - pos_m[:, :, None, :]  # (B, i, j, 2): from i to j
-    dist = rel.norm(dim=-1).clamp_min(1e-6)
-    toward = (vel_mps[:, :, None, :] * rel).sum(-1) / dist
-    return (toward / v_ref_mps[None, :, None]).clamp(0.0, 1.0)
+    return closing_factor(rel, vel_mps[:, :, None, :], v_ref_mps[None, :, None])

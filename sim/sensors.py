@@ -10,7 +10,7 @@ import math
 import torch
 
 from sim.config import SimConfig
-from sim.geometry import ray_box_distance, signed_distance, wrap_angle
+from sim.geometry import lateral_offset, ray_box_distance, signed_distance, wrap_angle
 from sim.map import LANE_WIDTH_M, ROAD_EDGE_Y_M, ROAD_HALF_LENGTH_M
 from sim.spaces import normalize_action, object_features
 
@@ -67,10 +67,8 @@ def proprioception(state, batch, cfg: SimConfig, low: torch.Tensor, high: torch.
     iv = batch.is_vehicle.expand_as(state.speed_mps)
     vmax = torch.where(iv, cfg.vehicle.speed_max_mps, cfg.robot.speed_max_mps)
     amax = torch.where(iv, -cfg.vehicle.accel_min_mps2, -cfg.robot.accel_min_mps2)
-    unit = batch.route_unit
-    rel = state.pos_m - batch.entry_xy_m
     # Lateral offset from the entry lane, positive to the left of travel (vehicles only).
-    lateral = unit[..., 0] * rel[..., 1] - unit[..., 1] * rel[..., 0]
+    lateral = lateral_offset(state.pos_m, batch.entry_xy_m, batch.route_unit)
     lane_offset = torch.where(iv, lateral / LANE_WIDTH_M, 0.0)
     heading_err = torch.where(iv, wrap_angle(state.heading_rad - batch.route_heading_rad), 0.0)
     prev = normalize_action(state.prev_action, low, high)

@@ -23,7 +23,7 @@ import torch
 
 from sim.config import SimConfig
 from sim.dynamics import path_pose, path_step, vehicle_step
-from sim.geometry import box_corners, boxes_overlap, pairwise_signed_distance
+from sim.geometry import box_corners, boxes_overlap, lateral_offset, pairwise_signed_distance
 from sim.map import LANE_WIDTH_M, ROAD_EDGE_Y_M
 from sim.reward import pair_weights, reward_terms
 from sim.safety import closing_weights, cost_from_distances
@@ -177,12 +177,6 @@ class Stepper:
         s_new = torch.where(acted, s_new, state.s_m)
         accel = torch.where(acted, (speed_new - state.speed_mps) / dt, state.accel_mps2)
 
-        def lane_offset(p: torch.Tensor) -> torch.Tensor:
-            """|lateral offset| from the entry lane's centre line (vehicles' routes are straight)."""
-            rel = p - batch.entry_xy_m
-            unit = batch.route_unit
-            return (unit[..., 0] * rel[..., 1] - unit[..., 1] * rel[..., 0]).abs()
-
         # 3. events
         sd = self.pairwise(pos, heading, batch.half_extent_m)  # (B, N, N)
         both = acted[:, :, None] & acted[:, None, :]
@@ -200,7 +194,9 @@ class Stepper:
         offroad = offroad & acted & ~collided
         finished = acted & ~collided & ~offroad & (s_new >= batch.route_length_m)
 
-        # 4. rewards
+        # 4. rewards (vehicles' routes are straight: the lane's centre line is the route line)
+        off_before = lateral_offset(state.pos_m, batch.entry_xy_m, batch.route_unit)
+        off_after = lateral_offset(pos, batch.entry_xy_m, batch.route_unit)
         terms = reward_terms(
             cfg.reward,
             acted,
@@ -214,7 +210,7 @@ class Stepper:
             collided,
             offroad,
             (s_new - state.s_m) / batch.route_length_m,
-            torch.where(iv, (lane_offset(state.pos_m) - lane_offset(pos)) / LANE_WIDTH_M, 0.0),
+            torch.where(iv, (off_before.abs() - off_after.abs()) / LANE_WIDTH_M, 0.0),
         )
 
         # Episode statistics (vehicles: energy and jerk).
