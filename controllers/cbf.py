@@ -43,6 +43,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from controllers._cbf_kernels import feasible, scene_rows
 from controllers.scene import ACTION_WEIGHT, Scene, accel_map, disc_cover
 from sim.map import ROAD_EDGE_Y_M
 
@@ -242,127 +243,84 @@ def build_problems(scene: Scene, nominal: np.ndarray, cfg: CBFConfig = CBFConfig
     ``nominal``: (N, 2) normalised actions. Returns {slot: problem}; each problem equals
     ``build_problem(scene, slot, nominal[slot], cfg)`` (same rows in the same order).
     """
-    g1, g2 = cfg.gamma1, cfg.gamma2
     act = np.nonzero(scene.active)[0]
     if not len(act):
         return {}
     sim = scene.cfg
-    veh = scene.is_vehicle[act]
-    nom = np.asarray(nominal, dtype=float)[act].copy()
-    nom[~veh, 1] = 0.0
-    # Input bounds (as _bounds, per class).
-    mid = np.empty(len(act))
-    half = np.empty(len(act))
-    a_min, a_max, v_max = (np.empty(len(act)) for _ in range(3))
-    for flag, par in ((True, sim.vehicle), (False, sim.robot)):
-        m = veh == flag
-        mid[m], half[m] = accel_map(par)
-        a_min[m], a_max[m], v_max[m] = par.accel_min_mps2, par.accel_max_mps2, par.speed_max_mps
-    v = scene.speed_mps[act]
-    a_lo = np.maximum(a_min, -v / sim.dt_s)
-    a_hi = np.maximum(np.minimum(a_max, (v_max - v) / sim.dt_s), a_lo)
-    lo = np.stack(((a_lo - mid) / half, np.where(veh, -1.0, 0.0)), -1)
-    hi = np.stack(((a_hi - mid) / half, np.where(veh, 1.0, 0.0)), -1)
-    # Ego disc covers, padded to the largest disc count; radius per agent.
-    covers = [disc_cover(scene.half_extent_m[i]) for i in act]
-    n_disc = np.array([len(c.offsets_m) for c in covers])
-    dm = int(n_disc.max())
-    off = np.zeros((len(act), dm))
-    for k, c in enumerate(covers):
-        off[k, : len(c.offsets_m)] = c.offsets_m
-    ego_ok = np.arange(dm)[None] < n_disc[:, None]  # (A, Dm)
-    rad = np.array([c.radius_m for c in covers])
-    # Ego kinematics: c'' = J u + k per disc (see build_problem).
-    l_r = 0.5 * sim.vehicle.wheelbase_m
-    steer_max = sim.vehicle.steer_max_rad
-    beta = np.where(veh, np.arctan(0.5 * np.tan(scene.steer_rad[act])), 0.0)
-    psi = np.where(veh, scene.heading_rad[act], scene.route_heading_rad[act])
-    e_c = np.stack((np.cos(psi + beta), np.sin(psi + beta)), -1)
-    n_c = np.stack((-e_c[:, 1], e_c[:, 0]), -1)
-    e_h = np.stack((np.cos(psi), np.sin(psi)), -1)
-    n_h = np.stack((-e_h[:, 1], e_h[:, 0]), -1)
-    yaw = np.where(veh, v * np.sin(beta) / l_r, 0.0)
-    d_n = nom[:, 1] * steer_max
-    t = 0.5 * np.tan(d_n)
-    gg = t / np.sqrt(1 + t * t)
-    dg = 0.5 / np.cos(d_n) ** 2 * (1 + t * t) ** -1.5
-    lat = np.where(veh, v * v / l_r, 0.0)
-    steer_col = np.where(veh[:, None], (lat * dg * steer_max)[:, None] * n_c, 0.0)
-    j_cols = np.stack((half[:, None] * e_c, steer_col), -1)  # (A, 2, 2)
-    k_base = mid[:, None] * e_c + np.where(veh[:, None], (lat * (gg - dg * d_n))[:, None] * n_c, 0.0)
-    centres = scene.pos_m[act][:, None, :] + off[..., None] * e_h[:, None, :]  # (A, Dm, 2)
-    c_vel = v[:, None, None] * e_c[:, None, :] + (off * yaw[:, None])[..., None] * n_h[:, None, :]
-    k_disc = k_base[:, None, :] - (off * yaw[:, None] ** 2)[..., None] * e_h[:, None, :]
-    # Neighbours: up to max_neighbours other active agents within range, nearest first (stable).
-    rng = np.where(veh, cfg.range_vehicle_m, cfg.range_robot_m)
-    dist = np.hypot(*(scene.pos_m[None, :, :] - scene.pos_m[act][:, None, :]).transpose(2, 0, 1))  # (A, N)
-    ok = scene.active[None, :] & (dist < rng[:, None])
-    ok[np.arange(len(act)), act] = False
-    kmax = min(cfg.max_neighbours, scene.n)
-    order = np.argsort(np.where(ok, dist, np.inf), axis=1, kind="stable")[:, :kmax]  # (A, K)
-    nb_ok = np.take_along_axis(ok, order, 1)
-    # Neighbour discs (A, K, Dm) from the scene's disc table, owner-major like _neighbour_discs.
-    d = scene.discs
-    first = np.searchsorted(d["owner"], np.arange(scene.n))
-    count = np.bincount(d["owner"], minlength=scene.n)
-    slot_k = np.arange(dm)[None, None]
-    o_ok = nb_ok[..., None] & (slot_k < count[order][..., None])
-    o_ix = np.where(o_ok, first[order][..., None] + slot_k, 0)
-    o_c, o_v, o_r = d["centre"][o_ix], d["velocity"][o_ix], d["radius"][o_ix]  # (A, K, Dm, ...)
-    # Pairs (A, Dm_ego, K * Dm): the same order as build_problem's (ego disc major).
-    o_c, o_v, o_r = o_c.reshape(len(act), -1, 2), o_v.reshape(len(act), -1, 2), o_r.reshape(len(act), -1)
-    pair_ok = ego_ok[:, :, None] & o_ok.reshape(len(act), 1, -1)
-    dp = centres[:, :, None, :] - o_c[:, None]
-    dv = c_vel[:, :, None, :] - o_v[:, None]
-    big_d = rad[:, None, None] + o_r[:, None, :] + cfg.margin_m
-    h = (dp * dp).sum(-1) - big_d**2
-    h_dot = 2 * (dp * dv).sum(-1)
-    rows = 2 * np.einsum("aemi,aij->aemj", dp, j_cols)
-    rhs = -2 * (dv * dv).sum(-1) - 2 * (dp * k_disc[:, :, None, :]).sum(-1) - (g1 + g2) * h_dot - g1 * g2 * h
-    n_pairs = rows.shape[1] * rows.shape[2]
-    flat_ok = pair_ok.reshape(len(act), n_pairs)
-    flat_h = np.where(flat_ok, h.reshape(len(act), n_pairs), np.inf)
-    rank = np.argsort(flat_h, axis=1, kind="stable")
-    keep_flags = np.zeros_like(flat_ok)
-    np.put_along_axis(keep_flags, rank[:, : cfg.max_rows], True, 1)
-    keep_flags &= flat_ok
-    rows = rows.reshape(len(act), n_pairs, 2)
-    rhs = rhs.reshape(len(act), n_pairs)
-    pe = np.repeat(np.arange(dm), n_pairs // dm)
-    pm = np.tile(np.arange(n_pairs // dm), dm)
-    meta = np.stack(
-        (
-            np.repeat(order, dm, axis=1)[:, pm],
-            np.broadcast_to(pe, rows.shape[:2]),
-            np.tile(np.arange(dm), kmax)[pm][None].repeat(len(act), 0),
-        ),
-        -1,
-    )  # (A, P, 3)
-    # Road rows (vehicles): per ego disc, top then bottom (build_problem's order).
-    sign = np.tile(np.array([-1.0, 1.0]), dm)  # (2 Dm,)
-    edge = (ROAD_EDGE_Y_M - rad)[:, None]
-    y, yd, ky = (np.repeat(x[..., 1], 2, axis=1) for x in (centres, c_vel, k_disc))  # (A, 2 Dm)
-    road_rows = sign[None, :, None] * j_cols[:, 1][:, None, :]
-    road_rhs = -sign * ky - (g1 + g2) * sign * yd - g1 * g2 * (edge + sign * y)
-    road_ok = veh[:, None] & np.repeat(ego_ok, 2, axis=1)
-    road_meta = np.stack(
-        np.broadcast_arrays(np.where(sign < 0, -1, -2)[None], (np.arange(2 * dm) // 2)[None], np.zeros((1, 1), int)), -1
+    covers = [disc_cover(e) for e in scene.half_extent_m]
+    n_disc = np.array([len(c.offsets_m) for c in covers], dtype=np.int64)
+    offsets = np.zeros((scene.n, int(n_disc.max())))
+    for j, c in enumerate(covers):
+        offsets[j, : len(c.offsets_m)] = c.offsets_m
+    radius = np.array([c.radius_m for c in covers])
+    class_par = np.array(
+        [[*accel_map(p), p.accel_min_mps2, p.accel_max_mps2, p.speed_max_mps] for p in (sim.robot, sim.vehicle)]
     )
-    all_rows = np.concatenate((rows, road_rows), 1)
-    all_rhs = np.concatenate((rhs, road_rhs), 1)
-    all_ok = np.concatenate((keep_flags, road_ok), 1)
-    all_meta = np.concatenate((meta, np.broadcast_to(road_meta, (len(act), 2 * dm, 3))), 1).astype(int)
-    norm = np.sqrt((all_rows * all_rows).sum(-1))
-    scale = np.where(norm < 1e-9, 1.0, norm)
-    all_rows = all_rows / scale[..., None]
-    all_rhs = all_rhs / scale
+    par = np.array(
+        [
+            cfg.gamma1,
+            cfg.gamma2,
+            cfg.margin_m,
+            cfg.range_vehicle_m,
+            cfg.range_robot_m,
+            0.5 * sim.vehicle.wheelbase_m,
+            sim.vehicle.steer_max_rad,
+            ROAD_EDGE_Y_M,
+            sim.dt_s,
+            0.0,
+        ]
+    )
+    f64 = np.float64
+    rows, rhs, meta, count, nom, lo, hi = scene_rows(
+        act.astype(np.int64),
+        np.ascontiguousarray(scene.active, dtype=np.bool_),
+        np.ascontiguousarray(scene.is_vehicle, dtype=np.bool_),
+        np.ascontiguousarray(scene.pos_m, dtype=f64),
+        np.ascontiguousarray(scene.heading_rad, dtype=f64),
+        np.ascontiguousarray(scene.route_heading_rad, dtype=f64),
+        np.ascontiguousarray(scene.steer_rad, dtype=f64),
+        np.ascontiguousarray(scene.speed_mps, dtype=f64),
+        np.ascontiguousarray(nominal, dtype=f64),
+        offsets,
+        n_disc,
+        radius,
+        class_par,
+        par,
+        min(cfg.max_neighbours, scene.n),
+        cfg.max_rows,
+    )
+    veh = scene.is_vehicle[act]
     out = {}
     for a, i in enumerate(act):
-        sel = all_ok[a]
-        out[int(i)] = CBFProblem(
-            nom[a], all_rows[a, sel], all_rhs[a, sel], all_meta[a, sel], lo[a], hi[a], bool(veh[a])
-        )
+        m = count[a]
+        out[int(i)] = CBFProblem(nom[a], rows[a, :m], rhs[a, :m], meta[a, :m], lo[a], hi[a], bool(veh[a]))
     return out
+
+
+def hard_feasible(p: CBFProblem, tol: float = 1e-7) -> bool:
+    """Whether some u in the box meets every row, A u >= b - tol (an exact presolve).
+
+    The feasible set is a polygon in at most two free action components; it is decided exactly
+    (``controllers._cbf_kernels.feasible``: interval intersection, or polygon vertices). This spares
+    an infeasible decision OSQP's certificate run (about 150 ADMM iterations).
+    """
+    if not len(p.b):
+        return True
+    return bool(feasible(np.ascontiguousarray(p.A, dtype=float), p.b, p.u_lo, p.u_hi, tol))
+
+
+_OSQP_INFTY = 1e30
+"""OSQP's infinity (bounds beyond it are free)."""
+
+
+@dataclass(frozen=True)
+class _Answer:
+    """The parts of an OSQP solve the filter reads."""
+
+    x: np.ndarray
+    status_val: int
+    iter: int
+    status_polish: int
 
 
 @dataclass
@@ -372,6 +330,8 @@ class _Solver:
     cfg: CBFConfig
     n_con: int
     prob: osqp.OSQP = field(init=False)
+    fast: bool = True
+    """Call the compiled solver directly (False: through osqp's Python wrapper)."""
     n_solves: int = 0
     n_retries: int = 0
 
@@ -397,47 +357,71 @@ class _Solver:
             polishing=True,
             warm_starting=True,
             adaptive_rho_interval=25,  # a fixed interval: OSQP's default is timing-based, hence not reproducible
+            # (Ruiz scaling stays on: without it the relaxed QP, slack weight 100x the action weights, stalls)
             verbose=False,
         )
+        # The compiled solver behind osqp's Python wrapper. Its update() and solve() add about 40 us of
+        # Python per call (constant lookups, a namespace of every info field), a third of a
+        # decision; both paths give the same iterates (tests/test_cbf.py).
+        self._ext = getattr(self.prob, "_solver", None) if self.fast else None
 
-    def load(self, p: CBFProblem) -> np.ndarray:
+    def _update(self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray, vals: np.ndarray) -> None:
+        if self._ext is None:
+            self.prob.update(q=q, l=lower, u=upper, Ax=vals)
+            return
+        self._ext.update_data_vec(q=q, l=lower, u=upper)
+        self._ext.update_data_mat(P_x=None, P_i=None, A_x=vals, A_i=None)
+
+    def _solve(self) -> _Answer:
+        if self._ext is None:
+            res = self.prob.solve(raise_error=False)
+            info = res.info
+            x = res.x
+        else:
+            self._ext.solve()
+            info = self._ext.info
+            x = self._ext.solution.x
+        return _Answer(np.array(x, dtype=float), int(info.status_val), int(info.iter), int(info.status_polish))
+
+    def load(self, p: CBFProblem) -> tuple[np.ndarray, np.ndarray]:
+        """The constraint matrix values (CSC order) and lower bounds of ``p``."""
         n, m = self.n_con, len(p.b)
         if m > n:
             raise ValueError(f"CBF problem has {m} rows, the solver was built for {n}")
-        ax = np.zeros((n, 3))
-        ax[:m, :2] = p.A
-        ax[:m, 2] = 1.0
-        # CSC order: column by column, rows ascending (the bounds rows hold the identity).
-        vals = np.concatenate([np.append(ax[:, c], 1.0) for c in range(3)])
-        lower = np.full(n + 3, -np.inf)
+        # CSC order: column by column, rows ascending; each column ends with its bounds row (1).
+        vals = np.zeros((3, n + 1))
+        vals[:2, :m] = p.A.T
+        vals[2, :m] = 1.0
+        vals[:, n] = 1.0
+        lower = np.full(n + 3, -_OSQP_INFTY)
         lower[:m] = p.b
-        return vals, lower
+        return vals.reshape(-1), lower
 
     def solve(self, p: CBFProblem, slack_free: bool, slack_value: float = 0.0):
         vals, lower = self.load(p)
         n = self.n_con
         lower[n : n + 2] = p.u_lo
-        upper = np.full(n + 3, np.inf)
+        upper = np.full(n + 3, _OSQP_INFTY)
         upper[n : n + 2] = p.u_hi
         lower[n + 2] = 0.0 if slack_free else slack_value
-        upper[n + 2] = np.inf if slack_free else slack_value
+        upper[n + 2] = _OSQP_INFTY if slack_free else slack_value
         w = ACTION_WEIGHT
         q = np.array([-2 * w[0] * p.nominal[0], -2 * w[1] * p.nominal[1], self.cfg.slack_linear])
-        self.prob.update(q=q, l=lower, u=upper, Ax=vals)
+        self._update(q, lower, upper, vals)
         self.last = (vals, lower, upper, q)
-        res = self.prob.solve(raise_error=False)
+        res = self._solve()
         self.n_solves += 1
-        if res.info.status_val == osqp.SolverStatus.OSQP_MAX_ITER_REACHED:
+        if res.status_val == osqp.SolverStatus.OSQP_MAX_ITER_REACHED:
             # Slow ADMM convergence (typically from a cold start on the slack phase): go on from
             # where it stopped rather than from scratch.
-            res = self.prob.solve(raise_error=False)
+            res = self._solve()
             self.n_retries += 1
-        if not (_status_ok(res) and res.info.status_polish == 1) and not _status_infeasible(res):
+        if not (_status_ok(res) and res.status_polish == 1) and not _status_infeasible(res):
             # Not polished, or out of iterations: once more from a cold start at tighter tolerances.
             first = res
             self.prob.warm_start(x=np.zeros(3), y=np.zeros(self.n_con + 3))
             self.prob.update_settings(eps_abs=1e-8, eps_rel=1e-8, max_iter=50000)
-            res = self.prob.solve(raise_error=False)
+            res = self._solve()
             self.prob.update_settings(eps_abs=self.cfg.eps, eps_rel=self.cfg.eps, max_iter=20000)
             self.n_retries += 1
             if _status_ok(first) and not _status_ok(res):
@@ -497,11 +481,11 @@ class _Solver:
 
 
 def _status_ok(res) -> bool:
-    return res.info.status_val in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+    return res.status_val in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
 
 
 def _status_infeasible(res) -> bool:
-    return res.info.status_val in (
+    return res.status_val in (
         osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
         osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
     )
@@ -516,12 +500,21 @@ class CBFFilter:
 
     def __init__(self, cfg: CBFConfig = CBFConfig()):
         self.cfg = cfg
-        self._solvers: dict[int, _Solver] = {}
+        self._solvers: dict[tuple[int, bool], _Solver] = {}
+        self._relaxed_last: dict[int, bool] = {}
 
-    def solver(self, slot: int) -> _Solver:
-        if slot not in self._solvers:
-            self._solvers[slot] = _Solver(self.cfg, self.cfg.max_rows + 6)
-        return self._solvers[slot]
+    def solver(self, slot: int, relaxed: bool = False) -> _Solver:
+        """The OSQP instance of agent slot ``slot`` for the hard phase, or (``relaxed``) the slack phase."""
+        key = (slot, relaxed)
+        if key not in self._solvers:
+            self._solvers[key] = _Solver(self.cfg, self.cfg.max_rows + 6)
+        return self._solvers[key]
+
+    def prepare(self, slots) -> None:
+        """Sets up the OSQP instances of these agent slots now (otherwise at their first QP)."""
+        for slot in slots:
+            self.solver(int(slot))
+            self.solver(int(slot), relaxed=True)
 
     def solve_problem(self, p: CBFProblem, slot: int = 0, scene: Scene | None = None, i: int = 0) -> CBFResult:
         t0 = time.perf_counter()
@@ -529,29 +522,42 @@ class CBFFilter:
         # that point also meets every barrier and road row it is the QP's optimum (slack 0).
         u_box = np.clip(p.nominal, p.u_lo, p.u_hi)
         if not len(p.b) or bool(np.all(p.A @ u_box >= p.b)):
+            self._relaxed_last[slot] = False
             return self._result(p, u_box, 0.0, "optimal", 0, t0, scene, i)
-        s = self.solver(slot)
-        res = s.solve(p, slack_free=False)
-        iters = res.info.iter
-        x, ok = self._accept(s, res)
+        iters = 0
+        ok = False
+        # Hard phase first (slack pinned at 0, well conditioned), unless this slot needed the slack
+        # at its previous decision: consecutive states are alike, so go straight to the relaxed QP.
+        # Both give the minimiser of the penalised QP (module doc: the penalty is exact).
+        relaxed_first = self._relaxed_last.get(slot, False)
+        if not relaxed_first and hard_feasible(p):
+            s = self.solver(slot)
+            res = s.solve(p, slack_free=False)
+            iters = res.iter
+            x, ok, _ = self._accept(s, res)
         if ok:
             u, slack, status = x[:2].copy(), 0.0, "optimal"
         else:
+            # The relaxed QP on its own instance, warm-started from this slot's previous one.
+            s = self.solver(slot, relaxed=True)
             res = s.solve(p, slack_free=True)
-            iters += res.info.iter
-            x, ok = self._accept(s, res)
+            iters += res.iter
+            x, ok, exact = self._accept(s, res)
             if ok:
                 u, slack = x[:2].copy(), max(float(x[2]), 0.0)
-                # The slack penalty dominates the objective here, which leaves u loose at ADMM
-                # tolerances; with s pinned at its optimum the u-part is well conditioned again.
-                res3 = s.solve(p, slack_free=False, slack_value=slack + 1e-10)
-                iters += res3.info.iter
-                x3, ok3 = self._accept(s, res3)
-                if ok3:
-                    u = x3[:2].copy()
-                status = "relaxed" if slack <= self.cfg.max_slack else "infeasible"
+                if not exact:
+                    # The slack penalty dominates the objective here, which leaves an unpolished u
+                    # loose at ADMM tolerances; with s pinned at its optimum the u-part is well
+                    # conditioned again.
+                    res3 = s.solve(p, slack_free=False, slack_value=slack + 1e-10)
+                    iters += res3.iter
+                    x3, ok3, _ = self._accept(s, res3)
+                    if ok3:
+                        u = x3[:2].copy()
+                status = "optimal" if slack == 0.0 else "relaxed" if slack <= self.cfg.max_slack else "infeasible"
             else:
                 u, slack, status = p.nominal.copy(), math.inf, "solver_error"
+        self._relaxed_last[slot] = slack > 0.0
         return self._result(p, u, slack, status, iters, t0, scene, i)
 
     def _result(self, p: CBFProblem, u, slack: float, status: str, iters: int, t0: float, scene, i: int) -> CBFResult:
@@ -577,12 +583,15 @@ class CBFFilter:
         )
 
     @staticmethod
-    def _accept(s: _Solver, res) -> tuple[np.ndarray, bool]:
-        """An OSQP answer we can use: solved, or out of iterations but exact after our KKT polish."""
+    def _accept(s: _Solver, res) -> tuple[np.ndarray, bool, bool]:
+        """(x, usable, exact): usable when solved, or out of iterations but exact after our KKT
+        polish; exact when the KKT polish (``_Solver.refine``) verified x as the optimum."""
         if res.x is None or not np.all(np.isfinite(res.x)) or _status_infeasible(res):
-            return res.x, False
+            return res.x, False, False
+        if _status_ok(res) and res.status_polish == 1:
+            return res.x, True, True  # OSQP's own polish: the KKT solution on the active set
         x, exact = s.refine(res.x)
-        return x, bool(_status_ok(res) or exact)
+        return x, bool(_status_ok(res) or exact), exact
 
     def filter(self, scene: Scene, i: int, nominal: np.ndarray) -> CBFResult:
         """The filtered action of agent ``i`` of ``scene`` for a nominal action in normalised units."""

@@ -270,6 +270,10 @@ def bench_safety(
     )
     lat: dict[str, list[float]] = {k: [] for k in keys}
     filters = {b: CBFFilter() for b in range(n_scenes)}
+    for f in filters.values():
+        f.prepare(range(env0.state.status.shape[1]))  # OSQP is set up once per agent, before the run
+    # Compile (or load from Numba's cache) the CBF kernels before timing: a one-off per process.
+    CBFFilter().filter_scene(scene_from_state(env0.batch, env0.state, 0, env0.cfg), states[0][2][0].double().numpy())
     problems, scenes = [], []
     shortcut = 0
     say("dmps and cbf")

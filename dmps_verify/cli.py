@@ -164,8 +164,12 @@ def _train_overrides(pairs: list[str]) -> dict:
         if not sep or name not in types:
             raise UsageError(f"--set {pair!r}: expected NAME=VALUE with NAME one of {', '.join(types)}")
         kind = types[name] if isinstance(types[name], str) else types[name].__name__
+        optional = kind.endswith(" | None")
+        kind = kind.removesuffix(" | None")
         try:
-            if kind == "bool":
+            if optional and raw.lower() == "none":
+                out[name] = None
+            elif kind == "bool":
                 if raw.lower() not in ("true", "false", "1", "0"):
                     raise ValueError(raw)
                 out[name] = raw.lower() in ("true", "1")

@@ -90,7 +90,10 @@ class TrainArgs:
     dmps_alpha: float = 0.3
     dmps_lr: float = 1e-3
     safety_coef: float = 0.5
-    """Weight of the actor's predicted-cost term (DMPS variants)."""
+    """Weight of the actor's predicted-cost term (DMPS variants), for robots, and for vehicles too
+    unless ``vehicle_safety_coef`` is set."""
+    vehicle_safety_coef: float | None = None
+    """Weight of the predicted-cost term for vehicles (None: ``safety_coef``)."""
     safety_samples: int = 1024
     """Samples of each minibatch the predicted-cost term is evaluated on."""
     dmps_columns: int = 384
@@ -541,7 +544,10 @@ class Trainer:
                         c = a.dmps.trajectory_cost(o[sub], mean.clamp(-1, 1)).mean()
                         for p in a.dmps.parameters():
                             p.requires_grad_(True)
-                        loss = loss + args.safety_coef * c
+                        coef = args.safety_coef
+                        if tag == "v" and args.vehicle_safety_coef is not None:
+                            coef = args.vehicle_safety_coef
+                        loss = loss + coef * c
                         stats[f"{tag}/predicted_cost"] = float(c.detach())
                 if not isinstance(loss, torch.Tensor):
                     continue

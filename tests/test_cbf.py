@@ -205,3 +205,62 @@ def test_scene_builder_on_dense_traffic():
                 checked += 1
         env.step(phys)
     assert checked > 20
+
+
+@st.composite
+def polygons(draw):
+    """Random rows over a box: a vehicle's 2D box, or a robot's (steering fixed at 0)."""
+    vehicle = draw(st.booleans())
+    m = draw(st.integers(1, 12))
+    rng = np.random.default_rng(draw(st.integers(0, 2**31 - 1)))
+    ang = rng.uniform(-math.pi, math.pi, m)
+    a = np.stack((np.cos(ang), np.sin(ang)), -1)
+    b = rng.uniform(-1.5, 1.0, m)
+    lo = np.array([rng.uniform(-1, 0), -1.0 if vehicle else 0.0])
+    hi = np.array([rng.uniform(0, 1), 1.0 if vehicle else 0.0])
+    return a, b, lo, hi
+
+
+@settings(max_examples=400, deadline=None)
+@given(polygons())
+def test_feasibility_presolve_matches_an_lp(case):
+    """hard_feasible decides {lo <= u <= hi, A u >= b} as the LP min t s.t. A u + t >= b does."""
+    from scipy.optimize import linprog
+
+    from controllers.cbf import CBFProblem, hard_feasible
+
+    a, b, lo, hi = case
+    p = CBFProblem(np.zeros(2), a, b, np.zeros((len(b), 3), int), lo, hi, bool(hi[1] > lo[1]))
+    # Variables (u_a, u_d, t): minimise t subject to -A u - t <= -b and the box.
+    res = linprog(
+        [0.0, 0.0, 1.0],
+        A_ub=np.concatenate((-a, -np.ones((len(b), 1))), 1),
+        b_ub=-b,
+        bounds=[(lo[0], hi[0]), (lo[1], hi[1]), (None, None)],
+        method="highs",
+    )
+    assert res.status == 0
+    t_min = res.x[2]  # the least uniform violation any point of the box has
+    if abs(t_min) > 1e-6:
+        assert hard_feasible(p) == (t_min < 0), t_min
+
+
+def test_compiled_osqp_path_equals_the_wrapper():
+    """Calling OSQP's compiled solver directly gives the Python wrapper's answers, iteration for iteration."""
+    from controllers.cbf import _Solver
+
+    rng = np.random.default_rng(3)
+    fast, slow = _Solver(CBFConfig(), 46), _Solver(CBFConfig(), 46, fast=False)
+    assert fast._ext is not None and slow._ext is None
+    for k in range(40):
+        scene = make_scene(
+            [
+                dict(kind="vehicle", x=0.0, y=-1.75, heading=0.0, speed=6.0 + 0.1 * k),
+                dict(kind="robot", x=12.0 - 0.2 * k, y=-1.75 + rng.uniform(-2, 2), heading=math.pi / 2, speed=1.0),
+            ]
+        )
+        p = build_problem(scene, 0, rng.uniform(-1, 1, 2))
+        for slack_free in (False, True):
+            x, y = fast.solve(p, slack_free), slow.solve(p, slack_free)
+            assert (x.status_val, x.iter, x.status_polish) == (y.status_val, y.iter, y.status_polish)
+            assert np.array_equal(x.x, y.x)
