@@ -27,10 +27,14 @@ The QP over x = (u_a, u_d, s):
     s.t. A_i u + s >= b_i (barriers, road),  u_lo <= u <= u_hi,  s >= 0
 
 With rho_l large this is an exact penalty: when the hard constraints can be met, s = 0 and u is
-the hard QP's solution. OSQP first solves with s pinned to 0 (well conditioned); only if that is
-infeasible does it release s. A slack above ``max_slack`` means infeasible: the filter returns
-full braking (steering from the relaxed QP) and sets ``infeasible``. cvxpy solves the same QP in
-one go as the test reference (``solve_cvxpy``).
+the hard QP's solution. A decision runs, in order: the box-clipped nominal action, which is the
+optimum whenever it meets every row (OSQP not called); an exact feasibility presolve
+(``hard_feasible``); OSQP with s pinned to 0 (well conditioned) when the rows can be met; and
+OSQP with s released when they cannot. A slot whose previous decision needed slack goes to the
+relaxed QP first. The hard and the relaxed QP have an OSQP instance each per agent slot, set up
+once and warm-started from that slot's previous solve. A slack above ``max_slack`` means
+infeasible: the filter returns full braking (steering from the relaxed QP) and sets
+``infeasible``. cvxpy solves the same QP in one go as the test reference (``solve_cvxpy``).
 """
 
 from __future__ import annotations
