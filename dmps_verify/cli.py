@@ -412,7 +412,12 @@ def cmd_evaluate(args) -> int:
     root = Path(args.models) if args.models else MODELS_DIR
     try:
         results = evaluate(
-            variants, args.episodes, args.scenario, root, progress=lambda m: err_console.print(f"[dim]{m}[/dim]")
+            variants,
+            args.episodes,
+            args.scenario,
+            root,
+            progress=lambda m: err_console.print(f"[dim]{m}[/dim]"),
+            fresh=args.fresh,
         )
     except FileNotFoundError as exc:
         raise UsageError(str(exc)) from None
@@ -473,6 +478,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--variants", default="", help="comma-separated; default all")
     s.add_argument("--models", default="", help="folder of <variant>/seed<k>/ checkpoints; default the shipped ones")
     s.add_argument("--out", default="docs/results")
+    s.add_argument(
+        "--fresh", action="store_true", help="re-run every seed (default: reuse the metrics cached beside a checkpoint)"
+    )
     s.set_defaults(func=cmd_evaluate)
 
     s = sub.add_parser("scenario", help="write a generated scenario file to start from")

@@ -9,6 +9,7 @@ run per shipped training seed; a method-level figure is the mean and std over tr
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import statistics
@@ -63,6 +64,19 @@ def _aggregate(per_seed: list[dict]) -> dict:
     return out
 
 
+def code_fingerprint() -> str:
+    """sha256 over the sources an evaluation rollout runs (sim/, controllers/, and the policy loader
+    and episode runner): a cached evaluation is reused only while none of them has changed."""
+    root = Path(__file__).resolve().parent.parent
+    files = sorted([*(root / "sim").glob("*.py"), *(root / "controllers").glob("*.py")])
+    files += [root / "dmps_verify" / "policies.py", root / "dmps_verify" / "simulate.py"]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.relative_to(root).as_posix().encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 def evaluate(
     variants: list[str],
     episodes: int,
@@ -70,8 +84,14 @@ def evaluate(
     models_root: Path = MODELS_DIR,
     batch_size: int = 64,
     progress: Callable[[str], None] | None = None,
+    fresh: bool = False,
 ) -> dict:
-    """Runs every shipped seed of each variant; returns ``{variant: {metric: {...}, "seeds": [...]}}``."""
+    """Runs every shipped seed of each variant; returns ``{variant: {metric: {...}, "seeds": [...]}}``.
+
+    Each seed's metrics are kept beside its checkpoint (``eval_<density>_<episodes>.json``, keyed
+    by the checkpoint's sha256, the density, the episode count and the first scenario seed) and
+    reused while that key matches, so evaluations can run in parallel over disjoint variants and
+    be tabulated once. ``fresh`` re-runs every seed."""
     scenarios = scenarios_for(density, episodes, EVAL_SEED0)
     results = {}
     for variant in variants:
@@ -80,12 +100,24 @@ def evaluate(
             raise FileNotFoundError(f"no shipped checkpoints for {variant!r} under {models_root / variant}")
         per_seed, history = [], []
         for folder in seeds:
-            if progress:
-                progress(f"{variant} {folder.name}")
-            policy = load_policy(folder)
-            per_seed.append(run_episodes(scenarios, policy, policy.cfg, batch_size=batch_size).metrics)
-            info = json.loads((folder / "final.json").read_text())["info"]
-            history.append(info["history"])
+            final = json.loads((folder / "final.json").read_text())
+            key = {"checkpoint_sha256": final["sha256"], "density": density, "episodes": episodes}
+            key["first_seed"] = EVAL_SEED0
+            key["code_sha256"] = code_fingerprint()
+            cache = folder / f"eval_{density}_{episodes}.json"
+            cached = json.loads(cache.read_text()) if cache.exists() and not fresh else None
+            if cached is not None and cached.get("key") == key:
+                if progress:
+                    progress(f"{variant} {folder.name}: cached ({cache.name})")
+                metrics = cached["metrics"]
+            else:
+                if progress:
+                    progress(f"{variant} {folder.name}")
+                policy = load_policy(folder)
+                metrics = run_episodes(scenarios, policy, policy.cfg, batch_size=batch_size).metrics
+                cache.write_text(json.dumps({"key": key, "metrics": metrics}, indent=1) + "\n")
+            per_seed.append(metrics)
+            history.append(final["info"]["history"])
         results[variant] = {
             **_aggregate(per_seed),
             "seeds": [f.name for f in seeds],

@@ -62,7 +62,7 @@ def test_bad_variant_exits_2(tmp_path):
     assert main(["train", "--variant", "bogus", "--out", str(tmp_path)]) == 2
 
 
-def test_evaluate_writes_tables_and_plots(tmp_path):
+def test_evaluate_writes_tables_and_plots(tmp_path, monkeypatch):
     models = tmp_path / "models"
     for variant, seeds in (("dmps", (0, 1)), ("dmps-no-grad", (0,))):
         for seed in seeds:
@@ -88,6 +88,18 @@ def test_evaluate_writes_tables_and_plots(tmp_path):
     ):
         assert (res / fig).stat().st_size > 5_000
     assert main(["evaluate", "--variants", "am", "--models", str(models), "--out", str(res)]) == 2
+    # A second run reuses each seed's cached metrics; --fresh re-runs them.
+    assert (models / "dmps" / "seed1" / "eval_light_1.json").exists()
+    import dmps_verify.evaluate as ev
+
+    def no_rollouts(*a, **k):
+        raise AssertionError("ran episodes despite the cache")
+
+    monkeypatch.setattr(ev, "run_episodes", no_rollouts)
+    assert main(["evaluate", *args, "--out", str(tmp_path / "again")]) == 0
+    assert json.loads((tmp_path / "again" / "table1.json").read_text())["dmps"] == t1["dmps"]
+    with pytest.raises(AssertionError, match="despite the cache"):
+        main(["evaluate", *args, "--fresh", "--out", str(tmp_path / "fresh")])
 
 
 def test_simulate_with_trained_policy_and_tampered_checkpoint(tmp_path):
