@@ -134,6 +134,64 @@ def _fmt(entry: dict, pct: bool) -> str:
     return f"{entry['mean']:.1f} +- {entry['std']:.1f}" if pct else f"{entry['mean']:.2f} +- {entry['std']:.2f}"
 
 
+def paper_claims(results: dict) -> list[dict]:
+    """The paper's claims that issue 3 checks, each decided on the seed means of ``results``:
+    ``{"claim", "holds" (True, False, or None when a variant is missing), "detail"}``. The
+    method-level comparisons are among Table I's four methods."""
+    mean = {v: {k: r[k]["mean"] for k in METRIC_KEYS} for v, r in results.items()}
+    methods = [v for v in PAPER_TABLE1 if v in mean]
+    claims = []
+
+    def add(claim: str, needs: list[str], test, detail) -> None:
+        ok = all(v in mean for v in needs)
+        claims.append({"claim": claim, "holds": bool(test()) if ok else None, "detail": detail() if ok else "n/a"})
+
+    def ranked(key: str) -> str:
+        return "ascending: " + ", ".join(f"{v} {mean[v][key]:.2f}" for v in sorted(methods, key=lambda v: mean[v][key]))
+
+    full = ["vanilla", "rs", "am", "dmps"]
+    col, suc, dly = "collision_rate", "success_rate", "avg_delay_s"
+    add(
+        "DMPS-MAPPO has the lowest collision rate",
+        full,
+        lambda: (
+            min(methods, key=lambda v: mean[v][col]) == "dmps"
+            and sum(mean[v][col] == mean["dmps"][col] for v in methods) == 1
+        ),
+        lambda: ranked(col),
+    )
+    add(
+        "DMPS-MAPPO has the highest success rate",
+        full,
+        lambda: max(methods, key=lambda v: mean[v][suc]) == "dmps",
+        lambda: ranked(suc),
+    )
+    add(
+        "Vanilla MAPPO has the highest collision rate",
+        full,
+        lambda: max(methods, key=lambda v: mean[v][col]) == "vanilla",
+        lambda: ranked(col),
+    )
+    add(
+        "AM-MAPPO has the longest delay",
+        full,
+        lambda: max(methods, key=lambda v: mean[v][dly]) == "am",
+        lambda: ranked(dly),
+    )
+    add(
+        "DMPS-MAPPO collisions <= 4.8%", ["dmps"], lambda: mean["dmps"][col] <= 4.8, lambda: f"{mean['dmps'][col]:.2f}%"
+    )
+    add("DMPS-MAPPO success >= 81.6%", ["dmps"], lambda: mean["dmps"][suc] >= 81.6, lambda: f"{mean['dmps'][suc]:.2f}%")
+    for abl in ("dmps-no-pred", "dmps-no-grad"):
+        add(
+            f"{abl} collides more than DMPS-MAPPO",
+            ["dmps", abl],
+            lambda a=abl: mean[a][col] > mean["dmps"][col],
+            lambda a=abl: f"{a} {mean[a][col]:.2f}% vs dmps {mean['dmps'][col]:.2f}%",
+        )
+    return claims
+
+
 def write_tables(results: dict, out: Path) -> list[Path]:
     """``table1.md/json`` (methods) and ``table2.md/json`` (ablations), paper figures beside ours."""
     out.mkdir(parents=True, exist_ok=True)
@@ -175,6 +233,13 @@ def write_tables(results: dict, out: Path) -> list[Path]:
         n_seeds = {len(r["seeds"]) for r in rows.values()}
         n_eps = {r["episodes"] for r in rows.values()}
         lines += ["", f"Mean +- std over {sorted(n_seeds)} training seeds, {sorted(n_eps)} dense episodes per seed."]
+        if name == "table1":
+            claims = paper_claims(results)
+            (out / "claims.json").write_text(json.dumps(claims, indent=2) + "\n")
+            written.append(out / "claims.json")
+            verdict = {True: "holds", False: "**does not hold**", None: "not checked (variant missing)"}
+            lines += ["", "The paper's claims on these means:", ""]
+            lines += [f"- {c['claim']}: {verdict[c['holds']]} ({c['detail']})" for c in claims]
         (out / f"{name}.md").write_text("\n".join(lines) + "\n")
         written += [out / f"{name}.md", out / f"{name}.json"]
     return written

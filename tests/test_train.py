@@ -144,3 +144,29 @@ def test_closing_cost_counts_only_what_the_agent_moves_towards():
     assert torch.equal(held, held_c) and torch.equal(valid, valid_c)  # the same samples
     assert (closing <= plain + 1e-6).all()
     assert plain.max() > 0 and (closing < plain - 1e-6).any()
+
+
+def test_paper_claims_are_decided_on_the_means():
+    from dmps_verify.evaluate import METRIC_KEYS, paper_claims
+
+    def row(col, suc, delay):
+        vals = {"collision_rate": col, "success_rate": suc, "avg_delay_s": delay}
+        return {k: {"mean": vals.get(k, 0.0)} for k in METRIC_KEYS}
+
+    paper_like = {
+        "vanilla": row(18.5, 25.4, 12.5),
+        "rs": row(11.2, 52.3, 14.8),
+        "am": row(7.1, 61.5, 18.2),
+        "dmps": row(4.8, 81.6, 14.2),
+        "dmps-no-pred": row(9.2, 51.6, 0.0),
+        "dmps-no-grad": row(6.1, 68.4, 0.0),
+    }
+    assert all(c["holds"] for c in paper_claims(paper_like))
+    worse = {**paper_like, "am": row(0.0, 44.3, 0.6), "dmps": row(7.6, 43.7, 2.2)}
+    verdict = {c["claim"]: c["holds"] for c in paper_claims(worse)}
+    assert verdict["DMPS-MAPPO has the lowest collision rate"] is False
+    assert verdict["AM-MAPPO has the longest delay"] is False
+    assert verdict["Vanilla MAPPO has the highest collision rate"] is True
+    assert verdict["dmps-no-grad collides more than DMPS-MAPPO"] is False
+    partial = paper_claims({"dmps": paper_like["dmps"]})
+    assert [c["holds"] for c in partial[:4]] == [None] * 4 and partial[4]["holds"] is True
