@@ -238,7 +238,15 @@ def write_tables(results: dict, out: Path) -> list[Path]:
             (out / "claims.json").write_text(json.dumps(claims, indent=2) + "\n")
             written.append(out / "claims.json")
             verdict = {True: "holds", False: "**does not hold**", None: "not checked (variant missing)"}
-            lines += ["", "The paper's claims on these means:", ""]
+            lines += [
+                "",
+                "The paper's figures come from CARLA; ours from this project's simulator, with the models trained",
+                "here. Where they differ, the difference is what these models do in this simulator: nothing was",
+                "tuned to match (docs/RESULTS.md discusses why).",
+                "",
+                "The paper's claims on these means:",
+                "",
+            ]
             lines += [f"- {c['claim']}: {verdict[c['holds']]} ({c['detail']})" for c in claims]
         (out / f"{name}.md").write_text("\n".join(lines) + "\n")
         written += [out / f"{name}.md", out / f"{name}.json"]
