@@ -94,6 +94,10 @@ class TrainArgs:
     unless ``vehicle_safety_coef`` is set."""
     vehicle_safety_coef: float | None = None
     """Weight of the predicted-cost term for vehicles (None: ``safety_coef``)."""
+    team_progress: float = 0.0
+    """Each agent's training reward also gets this times the mean progress term of the agents that
+    acted in its scene (``team_credit``), so a robot that leaves a vehicle a gap shares its
+    progress. 0: off (the shipped models)."""
     safety_samples: int = 1024
     """Samples of each minibatch the predicted-cost term is evaluated on."""
     dmps_columns: int = 384
@@ -137,6 +141,14 @@ class TrainArgs:
             raise ValueError(
                 f"TrainArgs.rollout_len must be >= {spec.horizon + 2} for {self.variant} (horizon {spec.horizon} + 2)"
             )
+
+
+def team_credit(reward: torch.Tensor, progress: torch.Tensor, acted: torch.Tensor, coef: float) -> torch.Tensor:
+    """(B, N) rewards plus ``coef`` times the mean progress term over the agents that acted in each
+    scene (added to the agents that acted)."""
+    n = acted.sum(-1, keepdim=True).clamp_min(1)
+    mean = torch.where(acted, progress, 0.0).sum(-1, keepdim=True) / n
+    return torch.where(acted, reward + coef * mean, reward)
 
 
 class Agents(nn.Module):
@@ -299,7 +311,10 @@ class Trainer:
             act, phys, exec_norm, logp, value, glob, masks, corrected = self.act(obs)
             res = self.env.step(phys)
             acted = res.acted
-            self.ep_return += torch.where(acted, res.reward, 0.0)
+            reward = res.reward
+            if self.args.team_progress:
+                reward = team_credit(reward, res.terms["progress"], acted, self.args.team_progress)
+            self.ep_return += torch.where(acted, reward, 0.0)
             next_obs = res.obs
             valid_next = self.env.state.active.clone()
             done_envs = torch.nonzero(res.done)[:, 0].tolist()
@@ -311,7 +326,7 @@ class Trainer:
                 self.ep_return[i] = 0.0
             for lst, v in zip(
                 (r.obs, r.glob, r.act, r.exec_norm, r.logp, r.value, r.reward, r.acted, r.valid_next, r.cost),
-                (obs, glob, act, exec_norm, logp, value, res.reward, acted, valid_next, res.info.safety_cost),
+                (obs, glob, act, exec_norm, logp, value, reward, acted, valid_next, res.info.safety_cost),
                 strict=True,
             ):
                 lst.append(v)

@@ -170,3 +170,13 @@ def test_paper_claims_are_decided_on_the_means():
     assert verdict["dmps-no-grad collides more than DMPS-MAPPO"] is False
     partial = paper_claims({"dmps": paper_like["dmps"]})
     assert [c["holds"] for c in partial[:4]] == [None] * 4 and partial[4]["holds"] is True
+
+
+def test_team_credit_adds_the_mean_progress_of_the_agents_that_acted():
+    from dmps_verify.train import team_credit
+
+    reward = torch.tensor([[1.0, 2.0, 3.0]])
+    progress = torch.tensor([[0.3, 0.1, 9.0]])
+    acted = torch.tensor([[True, True, False]])
+    out = team_credit(reward, progress, acted, 2.0)
+    assert torch.allclose(out, torch.tensor([[1.4, 2.4, 3.0]]))
