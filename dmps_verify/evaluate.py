@@ -93,6 +93,8 @@ def evaluate(
     reused while that key matches, so evaluations can run in parallel over disjoint variants and
     be tabulated once. ``fresh`` re-runs every seed."""
     scenarios = scenarios_for(density, episodes, EVAL_SEED0)
+    code = code_fingerprint()
+    run_key = {"density": density, "episodes": episodes, "first_seed": EVAL_SEED0}
     results = {}
     for variant in variants:
         seeds = shipped_seeds(variant, models_root)
@@ -101,9 +103,7 @@ def evaluate(
         per_seed, history = [], []
         for folder in seeds:
             final = json.loads((folder / "final.json").read_text())
-            key = {"checkpoint_sha256": final["sha256"], "density": density, "episodes": episodes}
-            key["first_seed"] = EVAL_SEED0
-            key["code_sha256"] = code_fingerprint()
+            key = {"checkpoint_sha256": final["sha256"], "code_sha256": code, **run_key}
             cache = folder / f"eval_{density}_{episodes}.json"
             cached = json.loads(cache.read_text()) if cache.exists() and not fresh else None
             if cached is not None and cached.get("key") == key:
