@@ -56,6 +56,10 @@ class TrainArgs:
     num_envs: int = 64
     rollout_len: int = 64
     density: str = "dense"
+    curriculum: str = ""
+    """Lighter traffic first: ``"light:0.3,medium:0.2"`` draws light scenarios for the first 30% of
+    the step budget, medium ones for the next 20%, then ``density``'s (the slots stay ``density``'s,
+    the lighter scenarios leave some empty). Empty: ``density`` throughout (the shipped models)."""
     lr: float = 3e-4
     epochs: int = 5
     minibatches: int = 4
@@ -134,6 +138,7 @@ class TrainArgs:
         for name in ("steps", "num_envs", "rollout_len", "epochs", "minibatches", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainArgs.{name} must be >= 1")
+        curriculum_stages(self.curriculum, self.density)  # raises on a malformed schedule
         if self.held_cost not in ("all", "ahead", "closing"):
             raise ValueError(f"TrainArgs.held_cost must be 'all', 'ahead' or 'closing', got {self.held_cost!r}")
         spec = variant_spec(self.variant)
@@ -141,6 +146,29 @@ class TrainArgs:
             raise ValueError(
                 f"TrainArgs.rollout_len must be >= {spec.horizon + 2} for {self.variant} (horizon {spec.horizon} + 2)"
             )
+
+
+def curriculum_stages(spec: str, final: str) -> list[tuple[str, float]]:
+    """``"light:0.3,medium:0.2"`` -> [("light", 0.3), ("medium", 0.5), (final, 1.0)]: each density
+    with the fraction of the budget at which its stage ends. Raises ValueError naming the problem."""
+    stages, end = [], 0.0
+    for part in filter(None, (p.strip() for p in spec.split(","))):
+        name, sep, share = part.partition(":")
+        if not sep or name not in DENSITIES:
+            raise ValueError(f"TrainArgs.curriculum: expected DENSITY:FRACTION items, got {part!r}")
+        try:
+            frac = float(share)
+        except ValueError:
+            raise ValueError(f"TrainArgs.curriculum: {share!r} is not a number") from None
+        if not frac > 0:
+            raise ValueError(f"TrainArgs.curriculum: the share of {name!r} must be > 0")
+        end += frac
+        stages.append((name, end))
+    if end >= 1.0:
+        raise ValueError(f"TrainArgs.curriculum: the stages take {end:.2f} of the budget; leave some for {final!r}")
+    if any(DENSITIES[name][0] > DENSITIES[final][0] or DENSITIES[name][1] > DENSITIES[final][1] for name, _ in stages):
+        raise ValueError(f"TrainArgs.curriculum: every stage must fit {final!r}'s slots")
+    return [*stages, (final, 1.0)]
 
 
 def team_credit(reward: torch.Tensor, progress: torch.Tensor, acted: torch.Tensor, coef: float) -> torch.Tensor:
@@ -226,6 +254,7 @@ class Trainer:
         torch.manual_seed(args.seed)
         self.gen = torch.Generator().manual_seed(args.seed)
         n_v, n_r = DENSITIES[args.density]
+        self.stages = curriculum_stages(args.curriculum, args.density)
         self.env = IntersectionEnv(self.cfg, n_v, n_r, compile=args.compile)
         self.nv = n_v
         horizon = self.spec.horizon
@@ -246,8 +275,13 @@ class Trainer:
         self.episode_id = torch.zeros(args.num_envs, dtype=torch.long)
 
     # --- scenarios
+    def density_now(self) -> str:
+        """The density scenarios are drawn from at the current point of the budget (``curriculum``)."""
+        done = self.agent_steps / self.args.steps
+        return next(name for name, end in self.stages if done < end or end == 1.0)
+
     def _scenario(self):
-        s = generate(self.args.density, self.args.seed * 1_000_003 + self.next_scenario)
+        s = generate(self.density_now(), self.args.seed * 1_000_003 + self.next_scenario)
         self.next_scenario += 1
         return s
 
@@ -683,6 +717,7 @@ def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None
             "iteration": tr.iteration,
             "agent_steps": tr.agent_steps,
             "wall_s": round(tr.wall_s, 2),
+            "density": tr.density_now(),
             "episode_agents": s["agents"],
             "collision_rate": 100.0 * s["collided"] / n if s["agents"] else math.nan,
             "success_rate": 100.0 * s["finished"] / n if s["agents"] else math.nan,

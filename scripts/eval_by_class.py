@@ -1,28 +1,45 @@
 """Per-class outcomes of one checkpoint: the share of vehicles and of robots that finish, collide,
-time out or leave the road, on the evaluation scenarios (seeds from 10,000,000, deterministic).
+time out or leave the road (deterministic policy).
 
-    .venv/bin/python scripts/eval_by_class.py CHECKPOINT_DIR DENSITY EPISODES [final|latest]
+    .venv/bin/python scripts/eval_by_class.py CHECKPOINT_DIR DENSITY EPISODES [--name final|latest]
+        [--seed0 S] [--alpha A]
 
-The loaded policy's vehicle-slot count is set to DENSITY's (the actors are shared per class), so a
-model trained at one density can be run at another. A diagnostic for docs/RESULTS.md.
+Scenarios come from the validation seeds (20,000,000 on) by default, so that choosing a training
+setting does not look at the evaluation set (``--seed0 10000000`` is the evaluation set of
+``dmps-verify evaluate``). The loaded policy's vehicle-slot count is set to DENSITY's (the actors are
+shared per class), so a model trained at one density can be run at another. ``--alpha`` overrides a
+DMPS model's correction step size. A diagnostic for docs/RESULTS.md.
 """
 
-import sys
+import argparse
+import dataclasses
 
-from dmps_verify.evaluate import EVAL_SEED0
 from dmps_verify.policies import load_policy
 from dmps_verify.simulate import run_episodes, scenarios_for
 from sim.scenario import DENSITIES
 
-folder, density, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-pol = load_policy(folder, sys.argv[4] if len(sys.argv) > 4 else "final")
-pol.n_vehicles = DENSITIES[density][0]
-res = run_episodes(scenarios_for(density, n, EVAL_SEED0), pol, pol.cfg)
+VALIDATION_SEED0 = 20_000_000
+
+parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+parser.add_argument("folder")
+parser.add_argument("density", choices=sorted(DENSITIES))
+parser.add_argument("episodes", type=int)
+parser.add_argument("--name", default="final")
+parser.add_argument("--seed0", type=int, default=VALIDATION_SEED0)
+parser.add_argument("--alpha", type=float, default=None)
+opt = parser.parse_args()
+
+pol = load_policy(opt.folder, opt.name)
+pol.n_vehicles = DENSITIES[opt.density][0]
+if opt.alpha is not None:
+    pol.agents.dmps.cfg = dataclasses.replace(pol.agents.dmps.cfg, alpha=opt.alpha)
+res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), pol, pol.cfg)
 o, m = res.outcomes, res.metrics
 rate = {k: m[f"{k}_collision_rate"]["value"] for k in ("vr", "vv", "rr")}
 print(
-    f"{folder} {density}: collisions {m['collision_rate']['value']:.1f}% (vr {rate['vr']:.1f} vv {rate['vv']:.1f} "
-    f"rr {rate['rr']:.1f}), success {m['success_rate']['value']:.1f}%, delay {m['avg_delay_s']['value']:.2f} s"
+    f"{opt.folder} {opt.density} (seeds from {opt.seed0}): collisions {m['collision_rate']['value']:.1f}% "
+    f"(vr {rate['vr']:.1f} vv {rate['vv']:.1f} rr {rate['rr']:.1f}), success {m['success_rate']['value']:.1f}%, "
+    f"delay {m['avg_delay_s']['value']:.2f} s"
 )
 for name, mask in (("vehicles", o.is_vehicle & o.spawned), ("robots", ~o.is_vehicle & o.spawned)):
     total = max(int(mask.sum()), 1)

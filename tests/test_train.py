@@ -180,3 +180,25 @@ def test_team_credit_adds_the_mean_progress_of_the_agents_that_acted():
     acted = torch.tensor([[True, True, False]])
     out = team_credit(reward, progress, acted, 2.0)
     assert torch.allclose(out, torch.tensor([[1.4, 2.4, 3.0]]))
+
+
+def test_curriculum_draws_lighter_traffic_first_then_the_training_density():
+    from dmps_verify.train import curriculum_stages
+
+    assert curriculum_stages("", "dense") == [("dense", 1.0)]
+    stages = curriculum_stages("light:0.3, medium:0.2", "dense")
+    assert [n for n, _ in stages] == ["light", "medium", "dense"]
+    assert [e for _, e in stages] == pytest.approx([0.3, 0.5, 1.0])
+    for bad in ("light", "foggy:0.2", "light:x", "light:0", "light:0.6,medium:0.4", "dense:0.2"):
+        with pytest.raises(ValueError, match="curriculum"):
+            TrainArgs(curriculum=bad, density="medium" if bad == "dense:0.2" else "dense")
+    tr = Trainer(TrainArgs(variant="vanilla", steps=1000, num_envs=2, curriculum="light:0.5"))
+    light = tr._scenario()
+    tr.agent_steps = 600
+    dense = tr._scenario()
+    assert (len(light.vehicles), len(light.robots)) == (3, 4)
+    assert (len(dense.vehicles), len(dense.robots)) == (10, 15)
+    tr.agent_steps = 0
+    tr.reset_all()  # light scenarios on the dense slot layout: 7 of the 25 slots of each env used
+    assert tr.env.batch.present.sum(-1).tolist() == [7, 7]
+    assert tr.env.batch.present.shape == (2, 25)
