@@ -6,7 +6,8 @@
 # checkpoint has the budget is skipped). Safe to stop and start again. Each run's wall-clock time
 # is appended to runs/train_times.tsv and its log goes to runs/train_logs/<variant>_seed<k>.log.
 #   STEPS (default 2e7 agent-steps), SEEDS (default "0 1 2"), VARIANTS (default all six),
-#   PARALLEL (default 2), NUM_ENVS (default 32), OUT_ROOT (default dmps_verify/models).
+#   PARALLEL (default 2), NUM_ENVS (default 32), OUT_ROOT (default dmps_verify/models),
+#   SET (default empty: space-separated NAME=VALUE training settings, each passed as --set NAME=VALUE).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export STEPS=${STEPS:-20000000}
@@ -15,6 +16,7 @@ VARIANTS=${VARIANTS:-"dmps vanilla rs am dmps-no-pred dmps-no-grad"}
 PARALLEL=${PARALLEL:-2}
 export NUM_ENVS=${NUM_ENVS:-32}
 export OUT_ROOT=${OUT_ROOT:-dmps_verify/models}
+export SET=${SET:-}
 mkdir -p runs/train_logs
 
 run_one() {
@@ -29,10 +31,12 @@ PY
     echo "skip $variant seed $seed (done)"
     return 0
   fi
-  local start
+  local start item
+  local extra=()
+  for item in $SET; do extra+=(--set "$item"); done
   start=$(date +%s)
   OMP_NUM_THREADS=1 .venv/bin/dmps-verify train --variant "$variant" --seed "$seed" --steps "$STEPS" \
-    --num-envs "$NUM_ENVS" --out "$out" --compile --resume > "runs/train_logs/${variant}_seed${seed}.log" 2>&1
+    --num-envs "$NUM_ENVS" --out "$out" --compile --resume "${extra[@]}" > "runs/train_logs/${variant}_seed${seed}.log" 2>&1
   printf '%s\t%s\t%s\t%s\n' "$variant" "$seed" "$STEPS" "$(( $(date +%s) - start ))" >> runs/train_times.tsv
   rm -f "$out/latest.safetensors" "$out/latest.json"  # ship the weights only; resume state is not needed
   rm -rf "$out/tb"
