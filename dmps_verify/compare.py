@@ -82,7 +82,7 @@ def record_episode(scenario: Scenario, policy) -> Recording:
         st = env.state
         scenes.append(scene_from_state(env.batch, st, 0, cfg))
         obs_l.append(obs[0].clone())
-        nom_l.append(policy.nominal(obs)[0].clone())
+        nom_l.append(policy.nominal(obs, len(scenario.vehicles))[0].clone())
         poses.append(torch.cat((st.pos_m[0], st.heading_rad[0, :, None]), -1).numpy().copy())
         status.append(st.status[0].numpy().copy())
         if bool(env.done().all()):

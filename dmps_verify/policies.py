@@ -33,12 +33,16 @@ class LoadedPolicy:
     agents: Agents
     cfg: SimConfig
     n_vehicles: int
+    """Vehicle slots of the training layout (a call takes its split from the batch it is given)."""
     last_correction: CorrectionResult | None = None
 
     @torch.no_grad()
-    def nominal(self, obs: torch.Tensor) -> torch.Tensor:
-        """(B, N, 2) the policy's deterministic action in normalised units (continuous variants)."""
-        nv = self.n_vehicles
+    def nominal(self, obs: torch.Tensor, n_vehicles: int | None = None) -> torch.Tensor:
+        """(B, N, 2) the policy's deterministic action in normalised units (continuous variants).
+
+        ``n_vehicles``: vehicle slots of ``obs`` (vehicles first, as ``sim.state`` lays them out);
+        default the training layout's. The actors are shared per class, so any split works."""
+        nv = self.n_vehicles if n_vehicles is None else n_vehicles
         mv = self.agents.actor_v.mean(obs[:, :nv])
         mr = self.agents.actor_r.mean(obs[:, nv:])
         return torch.cat((mv, torch.cat((mr, torch.zeros_like(mr)), -1)), 1).clamp(-1.0, 1.0)
@@ -46,7 +50,7 @@ class LoadedPolicy:
     def __call__(self, batch, state, obs: torch.Tensor) -> torch.Tensor:
         spec = variant_spec(self.variant)
         low, high = slot_action_bounds(self.cfg, batch.is_vehicle, obs.dtype)
-        nv = self.n_vehicles
+        nv = int(batch.is_vehicle.sum())  # this batch's layout, whatever density it was trained at
         if spec.discrete:
             with torch.no_grad():
                 mv, mr = action_mask(batch, state, self.cfg)
@@ -56,7 +60,7 @@ class LoadedPolicy:
                 iv = torch.where(any_v[..., 0], iv, VEHICLE_BRAKE_INDEX)
                 ir = torch.where(any_r[..., 0], ir, ROBOT_BRAKE_INDEX)
                 return torch.cat((vehicle_actions()[iv], robot_actions()[ir]), 1).to(obs.dtype)
-        a = self.nominal(obs)
+        a = self.nominal(obs, nv)
         mask = (high > low).to(obs.dtype)
         if spec.correction == "gradient":
             res = correct(self.agents.dmps, obs, a, mask)

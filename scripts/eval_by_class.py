@@ -6,7 +6,7 @@ time out or leave the road (deterministic policy).
 
 Scenarios come from the validation seeds (20,000,000 on) by default, so that choosing a training
 setting does not look at the evaluation set (``--seed0 10000000`` is the evaluation set of
-``dmps-verify evaluate``). The loaded policy's vehicle-slot count is set to DENSITY's (the actors are
+``dmps-verify evaluate``). A policy takes its vehicle/robot slot split from the batch (the actors are
 shared per class), so a model trained at one density can be run at another. ``--alpha`` overrides a
 DMPS model's correction step size. A diagnostic for docs/RESULTS.md.
 """
@@ -30,7 +30,6 @@ parser.add_argument("--alpha", type=float, default=None)
 opt = parser.parse_args()
 
 pol = load_policy(opt.folder, opt.name)
-pol.n_vehicles = DENSITIES[opt.density][0]
 if opt.alpha is not None:
     pol.agents.dmps.cfg = dataclasses.replace(pol.agents.dmps.cfg, alpha=opt.alpha)
 res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), pol, pol.cfg)

@@ -202,3 +202,27 @@ def test_curriculum_draws_lighter_traffic_first_then_the_training_density():
     tr.reset_all()  # light scenarios on the dense slot layout: 7 of the 25 slots of each env used
     assert tr.env.batch.present.sum(-1).tolist() == [7, 7]
     assert tr.env.batch.present.shape == (2, 25)
+
+
+def test_a_policy_trained_dense_acts_per_class_in_light_traffic(tmp_path):
+    """The slot split comes from the batch, not from the training layout (10 vehicle slots)."""
+    from dmps_verify.simulate import scenarios_for
+    from sim.env import IntersectionEnv
+
+    out = tmp_path / "m"
+    assert main(["train", "--variant", "vanilla", "--out", str(out), *TINY]) == 0
+    pol = load_policy(out)
+    assert pol.n_vehicles == 10
+    scen = scenarios_for("light", 1, 3)
+    env = IntersectionEnv(pol.cfg, len(scen[0].vehicles), len(scen[0].robots))
+    obs = env.reset(scen)
+    for _ in range(40):  # until agents have spawned and observe something
+        obs = env.step(pol(env.batch, env.state, obs)).obs
+    act = pol(env.batch, env.state, obs)
+    with torch.no_grad():
+        want_r = pol.agents.actor_r.mean(obs[:, 3:]).clamp(-1, 1)
+        want_v = pol.agents.actor_v.mean(obs[:, :3]).clamp(-1, 1)
+    lo, hi = pol.cfg.robot.accel_min_mps2, pol.cfg.robot.accel_max_mps2
+    assert torch.allclose(act[:, 3:, 0], lo + (want_r[..., 0] + 1) / 2 * (hi - lo), atol=1e-6)
+    vlo, vhi = pol.cfg.vehicle.accel_min_mps2, pol.cfg.vehicle.accel_max_mps2
+    assert torch.allclose(act[:, :3, 0], vlo + (want_v[..., 0] + 1) / 2 * (vhi - vlo), atol=1e-6)
