@@ -30,7 +30,7 @@ def scene_rows(
     n_disc,  # (N,) int64
     radius,  # (N,)
     class_par,  # (2, 5): per class (0 robot, 1 vehicle) mid, half, a_min, a_max, v_max
-    par,  # (10,): g1, g2, margin, range_vehicle, range_robot, l_r, steer_max, road_edge, dt, _
+    par,  # (9,): g1, g2, margin, range_vehicle, range_robot, l_r, steer_max, road_edge, dt
     max_neighbours,
     max_rows,
 ):

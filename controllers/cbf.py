@@ -271,7 +271,6 @@ def build_problems(scene: Scene, nominal: np.ndarray, cfg: CBFConfig = CBFConfig
             sim.vehicle.steer_max_rad,
             ROAD_EDGE_Y_M,
             sim.dt_s,
-            0.0,
         ]
     )
     f64 = np.float64
