@@ -183,7 +183,7 @@ def _train_overrides(pairs: list[str]) -> dict:
 def cmd_train(args) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    from dmps_verify.train import TrainArgs, train
+    from dmps_verify.train import ResumeMismatch, TrainArgs, train
 
     try:
         targs = TrainArgs(
@@ -219,7 +219,10 @@ def cmd_train(args) -> int:
             )
             bar.update(task, completed=min(row["agent_steps"], args.steps), stats=stats)
 
-        tr = train(targs, resume=args.resume, progress=show)
+        try:
+            tr = train(targs, resume=args.resume, progress=show)
+        except ResumeMismatch as exc:
+            raise UsageError(str(exc)) from None
     console.print(
         f"trained {args.variant} seed {args.seed}: {tr.agent_steps:,} agent-steps, {tr.iteration} iterations, "
         f"{tr.wall_s:.0f} s; checkpoint {Path(args.out) / 'final.safetensors'}"

@@ -56,10 +56,12 @@ class TrainArgs:
     num_envs: int = 64
     rollout_len: int = 64
     density: str = "dense"
-    curriculum: str = ""
+    curriculum: str = "light:0.4"
     """Lighter traffic first: ``"light:0.3,medium:0.2"`` draws light scenarios for the first 30% of
     the step budget, medium ones for the next 20%, then ``density``'s (the slots stay ``density``'s,
-    the lighter scenarios leave some empty). Empty: ``density`` throughout (the shipped models)."""
+    the lighter scenarios leave some empty). Empty: ``density`` throughout. Trained in dense traffic
+    from the start, DMPS-MAPPO's vehicles learnt to wait before the robot corridors for the whole
+    episode; after 40% of the budget in light traffic they cross (docs/RESULTS.md)."""
     lr: float = 3e-4
     epochs: int = 5
     minibatches: int = 4
@@ -687,6 +689,32 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         for key in ("iteration", "agent_steps", "next_scenario", "wall_s", "history", "episode_stats"):
             setattr(self, key, info[key])
+        changed = resume_mismatch(self.args, info["args"])
+        if changed:
+            raise ResumeMismatch(
+                f"{self.args.out}: the run was started with other settings; resume it with the same ones "
+                f"({'; '.join(changed)}), or train into a new --out"
+            )
+
+
+RESUMABLE_CHANGES = frozenset({"steps", "out", "compile", "checkpoint_every"})
+"""Settings a run may be resumed with changed: a longer budget, a moved folder, compilation and the
+checkpoint interval change nothing of what it learns."""
+
+
+class ResumeMismatch(ValueError):
+    """A run resumed with settings other than those it was started with."""
+
+
+def resume_mismatch(args: TrainArgs, recorded: dict) -> list[str]:
+    """``name: recorded -> now`` for every setting (outside ``RESUMABLE_CHANGES``) that differs from
+    the checkpoint's. Settings the checkpoint predates are not compared."""
+    now = dataclasses.asdict(args)
+    return [
+        f"{k}: {recorded[k]!r} -> {now[k]!r}"
+        for k in sorted(now)
+        if k in recorded and k not in RESUMABLE_CHANGES and recorded[k] != now[k]
+    ]
 
 
 def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None] | None = None) -> Trainer:

@@ -226,3 +226,14 @@ def test_a_policy_trained_dense_acts_per_class_in_light_traffic(tmp_path):
     assert torch.allclose(act[:, 3:, 0], lo + (want_r[..., 0] + 1) / 2 * (hi - lo), atol=1e-6)
     vlo, vhi = pol.cfg.vehicle.accel_min_mps2, pol.cfg.vehicle.accel_max_mps2
     assert torch.allclose(act[:, :3, 0], vlo + (want_v[..., 0] + 1) / 2 * (vhi - vlo), atol=1e-6)
+
+
+def test_resume_with_other_settings_is_refused(tmp_path, capsys):
+    out = tmp_path / "run"
+    base = ["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), *TINY]
+    assert main(base) == 0
+    assert main([*base, "--resume", "--set", "gamma=0.995"]) == 2
+    assert "gamma: 0.99 -> 0.995" in capsys.readouterr().err
+    longer = [a if a != "4800" else "9600" for a in base]
+    assert main([*longer, "--resume"]) == 0  # a longer budget is a legitimate change
+    assert json.loads((out / "final.json").read_text())["info"]["agent_steps"] >= 9600
