@@ -257,6 +257,8 @@ class Trainer:
         self.gen = torch.Generator().manual_seed(args.seed)
         n_v, n_r = DENSITIES[args.density]
         self.stages = curriculum_stages(args.curriculum, args.density)
+        self.stage = 0
+        """Index of the curriculum stage reached."""
         self.env = IntersectionEnv(self.cfg, n_v, n_r, compile=args.compile)
         self.nv = n_v
         horizon = self.spec.horizon
@@ -278,9 +280,13 @@ class Trainer:
 
     # --- scenarios
     def density_now(self) -> str:
-        """The density scenarios are drawn from at the current point of the budget (``curriculum``)."""
+        """The density scenarios are drawn from at the current point of the budget (``curriculum``).
+
+        Stages only advance: a run resumed with a longer budget does not go back to lighter traffic."""
         done = self.agent_steps / self.args.steps
-        return next(name for name, end in self.stages if done < end or end == 1.0)
+        due = next(i for i, (_, end) in enumerate(self.stages) if done < end or end == 1.0)
+        self.stage = max(self.stage, due)
+        return self.stages[self.stage][0]
 
     def _scenario(self):
         s = generate(self.density_now(), self.args.seed * 1_000_003 + self.next_scenario)
@@ -673,6 +679,7 @@ class Trainer:
             "wall_s": self.wall_s,
             "history": self.history,
             "episode_stats": self.episode_stats,
+            "stage": self.stage,
         }
 
     def save(self, name: str = "latest", weights_only: bool = False) -> Path:
@@ -689,6 +696,7 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         for key in ("iteration", "agent_steps", "next_scenario", "wall_s", "history", "episode_stats"):
             setattr(self, key, info[key])
+        self.stage = info.get("stage", 0)  # checkpoints from before it: derived from the budget again
         changed = resume_mismatch(self.args, info["args"])
         if changed:
             raise ResumeMismatch(

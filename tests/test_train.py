@@ -198,10 +198,10 @@ def test_curriculum_draws_lighter_traffic_first_then_the_training_density():
     dense = tr._scenario()
     assert (len(light.vehicles), len(light.robots)) == (3, 4)
     assert (len(dense.vehicles), len(dense.robots)) == (10, 15)
-    tr.agent_steps = 0
-    tr.reset_all()  # light scenarios on the dense slot layout: 7 of the 25 slots of each env used
-    assert tr.env.batch.present.sum(-1).tolist() == [7, 7]
-    assert tr.env.batch.present.shape == (2, 25)
+    fresh = Trainer(TrainArgs(variant="vanilla", steps=1000, num_envs=2, curriculum="light:0.5"))
+    fresh.reset_all()  # light scenarios on the dense slot layout: 7 of the 25 slots of each env used
+    assert fresh.env.batch.present.sum(-1).tolist() == [7, 7]
+    assert fresh.env.batch.present.shape == (2, 25)
 
 
 def test_a_policy_trained_dense_acts_per_class_in_light_traffic(tmp_path):
@@ -237,3 +237,16 @@ def test_resume_with_other_settings_is_refused(tmp_path, capsys):
     longer = [a if a != "4800" else "9600" for a in base]
     assert main([*longer, "--resume"]) == 0  # a longer budget is a legitimate change
     assert json.loads((out / "final.json").read_text())["info"]["agent_steps"] >= 9600
+
+
+def test_a_longer_budget_on_resume_does_not_go_back_to_lighter_traffic(tmp_path):
+    args = TrainArgs(variant="vanilla", steps=1000, num_envs=2, curriculum="light:0.5", out=str(tmp_path))
+    tr = Trainer(args)
+    assert tr.density_now() == "light"
+    tr.agent_steps = 600
+    assert tr.density_now() == "dense"
+    tr.save()
+    longer = Trainer(TrainArgs(**{**args.__dict__, "steps": 2000}))
+    longer.restore()
+    assert longer.agent_steps == 600 and longer.density_now() == "dense"  # 30% of the new budget
+    assert Trainer(TrainArgs(**{**args.__dict__, "steps": 2000})).density_now() == "light"
