@@ -1,5 +1,6 @@
 """Training through the real CLI on tiny budgets: every variant saves, resumes and loads."""
 
+import dataclasses
 import json
 
 import pytest
@@ -208,6 +209,7 @@ def test_a_policy_trained_dense_acts_per_class_in_light_traffic(tmp_path):
     """The slot split comes from the batch, not from the training layout (10 vehicle slots)."""
     from dmps_verify.simulate import scenarios_for
     from sim.env import IntersectionEnv
+    from sim.spaces import denormalize_action, slot_action_bounds
 
     out = tmp_path / "m"
     assert main(["train", "--variant", "vanilla", "--out", str(out), *TINY]) == 0
@@ -220,12 +222,11 @@ def test_a_policy_trained_dense_acts_per_class_in_light_traffic(tmp_path):
         obs = env.step(pol(env.batch, env.state, obs)).obs
     act = pol(env.batch, env.state, obs)
     with torch.no_grad():
-        want_r = pol.agents.actor_r.mean(obs[:, 3:]).clamp(-1, 1)
         want_v = pol.agents.actor_v.mean(obs[:, :3]).clamp(-1, 1)
-    lo, hi = pol.cfg.robot.accel_min_mps2, pol.cfg.robot.accel_max_mps2
-    assert torch.allclose(act[:, 3:, 0], lo + (want_r[..., 0] + 1) / 2 * (hi - lo), atol=1e-6)
-    vlo, vhi = pol.cfg.vehicle.accel_min_mps2, pol.cfg.vehicle.accel_max_mps2
-    assert torch.allclose(act[:, :3, 0], vlo + (want_v[..., 0] + 1) / 2 * (vhi - vlo), atol=1e-6)
+        want_r = pol.agents.actor_r.mean(obs[:, 3:]).clamp(-1, 1)
+    want = torch.cat((want_v, torch.cat((want_r, torch.zeros_like(want_r)), -1)), 1)
+    low, high = slot_action_bounds(pol.cfg, env.batch.is_vehicle, obs.dtype)
+    assert torch.allclose(act[..., 0], denormalize_action(want, low, high)[..., 0], atol=1e-6)
 
 
 def test_resume_with_other_settings_is_refused(tmp_path, capsys):
@@ -246,7 +247,7 @@ def test_a_longer_budget_on_resume_does_not_go_back_to_lighter_traffic(tmp_path)
     tr.agent_steps = 600
     assert tr.density_now() == "dense"
     tr.save()
-    longer = Trainer(TrainArgs(**{**args.__dict__, "steps": 2000}))
+    longer = Trainer(dataclasses.replace(args, steps=2000))
     longer.restore()
     assert longer.agent_steps == 600 and longer.density_now() == "dense"  # 30% of the new budget
-    assert Trainer(TrainArgs(**{**args.__dict__, "steps": 2000})).density_now() == "light"
+    assert Trainer(dataclasses.replace(args, steps=2000)).density_now() == "light"
