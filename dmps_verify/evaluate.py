@@ -10,6 +10,7 @@ run per shipped training seed; a method-level figure is the mean and std over tr
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import math
 import statistics
@@ -279,6 +280,17 @@ def write_plots(results: dict, out: Path) -> list[Path]:
         m, s = smooth.mean(0), smooth.std(0)
         ax.plot(xs, m, label=v)
         ax.fill_between(xs, m - s, m + s, alpha=0.2)
+    # Curriculum stage changes (history rows name the scenario density they were trained on): the
+    # reward drops where the traffic gets denser, which is the schedule, not a collapse.
+    switches = {}
+    for r in results.values():
+        for hist in r["history"]:
+            for prev, row in itertools.pairwise(hist):
+                if prev.get("density") and row.get("density") and prev["density"] != row["density"]:
+                    switches.setdefault((prev["density"], row["density"]), row["agent_steps"])
+    for (a, b), x in switches.items():
+        ax.axvline(x, color="0.4", ls=":", lw=1)
+        ax.annotate(f"{a} -> {b}", (x, 1.0), xycoords=("data", "axes fraction"), fontsize=7, ha="left", va="top")
     ax.set_xlabel("agent-steps")
     ax.set_ylabel("mean reward per agent-step (training)")
     ax.set_title("Training curves (mean +- std over seeds)")

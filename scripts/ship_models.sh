@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Replaces the shipped checkpoints (dmps_verify/models/) with the finished runs under FROM (default
+# runs/matrix2): for each <variant>/seed<k>/ its final.safetensors, final.json, config.json and
+# cached evaluations (eval_*.json). Resume state (latest.*) and TensorBoard logs stay behind.
+# Refuses unless every variant has at least MIN_SEEDS (default 3) finished seeds.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+FROM=${FROM:-runs/matrix2}
+MIN_SEEDS=${MIN_SEEDS:-3}
+DEST=dmps_verify/models
+VARIANTS="vanilla rs am dmps dmps-no-pred dmps-no-grad"
+for v in $VARIANTS; do
+  n=$(find "$FROM/$v" -mindepth 2 -maxdepth 2 -name final.json 2>/dev/null | wc -l)
+  if [ "$n" -lt "$MIN_SEEDS" ]; then
+    echo "ship_models: $FROM/$v has $n finished seeds, need $MIN_SEEDS" >&2
+    exit 1
+  fi
+done
+rm -rf "${DEST:?}"/*/
+for v in $VARIANTS; do
+  for run in "$FROM/$v"/seed*/; do
+    [ -f "$run/final.json" ] || continue
+    target="$DEST/$v/$(basename "$run")"
+    mkdir -p "$target"
+    cp "$run"/final.safetensors "$run"/final.json "$target"/
+    for f in "$run"/config.json "$run"/eval_*.json; do
+      [ -f "$f" ] && cp "$f" "$target"/
+    done
+    echo "shipped $target"
+  done
+done
