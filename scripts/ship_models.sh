@@ -10,7 +10,10 @@ MIN_SEEDS=${MIN_SEEDS:-3}
 DEST=dmps_verify/models
 VARIANTS="vanilla rs am dmps dmps-no-pred dmps-no-grad"
 for v in $VARIANTS; do
-  n=$(find "$FROM/$v" -mindepth 2 -maxdepth 2 -name final.json 2>/dev/null | wc -l)
+  n=0
+  for f in "$FROM/$v"/seed*/final.json; do
+    if [ -f "$f" ]; then n=$((n + 1)); fi
+  done
   if [ "$n" -lt "$MIN_SEEDS" ]; then
     echo "ship_models: $FROM/$v has $n finished seeds, need $MIN_SEEDS" >&2
     exit 1
@@ -19,12 +22,12 @@ done
 rm -rf "${DEST:?}"/*/
 for v in $VARIANTS; do
   for run in "$FROM/$v"/seed*/; do
-    [ -f "$run/final.json" ] || continue
+    if [ ! -f "$run/final.json" ]; then continue; fi
     target="$DEST/$v/$(basename "$run")"
     mkdir -p "$target"
     cp "$run"/final.safetensors "$run"/final.json "$target"/
     for f in "$run"/config.json "$run"/eval_*.json; do
-      [ -f "$f" ] && cp "$f" "$target"/
+      if [ -f "$f" ]; then cp "$f" "$target"/; fi
     done
     echo "shipped $target"
   done
