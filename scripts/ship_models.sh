@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 FROM=${FROM:-runs/matrix2}
 MIN_SEEDS=${MIN_SEEDS:-3}
 DEST=dmps_verify/models
-VARIANTS="vanilla rs am dmps dmps-no-pred dmps-no-grad"
+VARIANTS=$(.venv/bin/python -c "from controllers.variants import VARIANTS; print(' '.join(VARIANTS))")
 for v in $VARIANTS; do
   n=0
   for f in "$FROM/$v"/seed*/final.json; do

@@ -221,10 +221,7 @@ def test_a_policy_trained_dense_acts_per_class_in_light_traffic(tmp_path):
     for _ in range(40):  # until agents have spawned and observe something
         obs = env.step(pol(env.batch, env.state, obs)).obs
     act = pol(env.batch, env.state, obs)
-    with torch.no_grad():
-        want_v = pol.agents.actor_v.mean(obs[:, :3]).clamp(-1, 1)
-        want_r = pol.agents.actor_r.mean(obs[:, 3:]).clamp(-1, 1)
-    want = torch.cat((want_v, torch.cat((want_r, torch.zeros_like(want_r)), -1)), 1)
+    want = pol.nominal(obs, 3)  # the light layout's 3 vehicle slots, not the training layout's 10
     low, high = slot_action_bounds(pol.cfg, env.batch.is_vehicle, obs.dtype)
     assert torch.allclose(act[..., 0], denormalize_action(want, low, high)[..., 0], atol=1e-6)
 
