@@ -95,6 +95,7 @@ def load_policy(directory: str | Path, name: str = "final") -> LoadedPolicy:
         SimConfig(
             lidar_beams=args.lidar_beams,
             encounter_features=args.encounter_features,
+            object_ranking=args.object_ranking,
             safety_cost="closing" if args.held_cost == "closing" else "separation",
         ),
     )

@@ -90,6 +90,9 @@ class TrainArgs:
     encounter_features: bool = True
     """``SimConfig.encounter_features``: closeness and closest-approach features per listed object.
     Checkpoints written before it existed load with it off."""
+    object_ranking: str = "distance"
+    """``SimConfig.object_ranking``: which agents the object list holds (``distance``: the nearest now;
+    ``approach``: the nearest over the next 3 s at constant velocities)."""
     dmps_latent: int = 64
     """Latent size of the shipped DMPS model (the paper's 256 is ``--dmps-latent 256``)."""
     dmps_hidden: int = 64
@@ -250,6 +253,7 @@ class Trainer:
             SimConfig(
                 lidar_beams=args.lidar_beams,
                 encounter_features=args.encounter_features,
+                object_ranking=args.object_ranking,
                 safety_cost="closing" if args.held_cost == "closing" else "separation",
             ),
         )

@@ -130,6 +130,11 @@ class SimConfig:
     """Length of the object list of nearest agents in the observation."""
     object_range_m: float = 30.0
     """Agents farther than this are left out of the object list, m."""
+    object_ranking: str = "distance"
+    """How the object list picks its ``k_nearest`` agents among those within range: ``distance``
+    (centre distance now) or ``approach`` (the closest centre distance over the next
+    ``sim.sensors.APPROACH_HORIZON_S`` under constant velocities, so an agent that closes in fast
+    from afar is listed before one that is near but moving away)."""
     safety_cost: str = "separation"
     """The ground-truth safety cost the step reports (``sim.safety``): ``separation`` or
     ``closing`` (each pair weighed by how fast the agent moves towards the other)."""
@@ -146,6 +151,8 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         _check_positive(self, "dt_s", "episode_limit_s", "lidar_range_m", "object_range_m", "chunk_size")
+        if self.object_ranking not in ("distance", "approach"):
+            raise ValueError(f"SimConfig.object_ranking must be 'distance' or 'approach', not {self.object_ranking!r}")
         if self.lidar_beams < 0:
             raise ValueError("SimConfig.lidar_beams must be >= 0")
         if self.k_nearest < 0:

@@ -94,13 +94,25 @@ def proprioception(state, batch, cfg: SimConfig, low: torch.Tensor, high: torch.
     return feats
 
 
+APPROACH_HORIZON_S = 3.0
+"""Look-ahead of the ``approach`` ranking of the object list, s."""
+
+
 def nearest_partners(
-    pos_m: torch.Tensor, active: torch.Tensor, k: int, range_m: float = math.inf
+    pos_m: torch.Tensor,
+    active: torch.Tensor,
+    k: int,
+    range_m: float = math.inf,
+    vel_mps: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The k nearest other active agents of each agent, by centre distance.
 
     Args:
         pos_m: (B, N, 2) centres; active: (B, N); k <= N - 1.
+        vel_mps: (B, N, 2) velocities. Given, the partners are ranked by their closest centre
+            distance over the next ``APPROACH_HORIZON_S`` under constant velocities instead of by
+            the distance now (``SimConfig.object_ranking = "approach"``); ``range_m`` still
+            applies to the distance now.
 
     Returns:
         idx (B, N, k) partner slots, nearest first, and valid (B, N, k): the partner is active,
@@ -108,10 +120,17 @@ def nearest_partners(
         invalid).
     """
     n = active.shape[-1]
-    dist = (pos_m[:, None, :, :] - pos_m[:, :, None, :]).norm(dim=-1)  # (B, N, N)
+    rel = pos_m[:, None, :, :] - pos_m[:, :, None, :]  # (B, N, N, 2): partner j relative to ego i
+    dist = rel.norm(dim=-1)  # (B, N, N)
     eligible = active[:, None, :] & active[:, :, None] & (dist <= range_m)
     eligible &= ~torch.eye(n, dtype=torch.bool, device=dist.device)
-    near_d, idx = torch.topk(torch.where(eligible, dist, math.inf), k, dim=-1, largest=False)
+    key = dist
+    if vel_mps is not None:
+        dv = vel_mps[:, None, :, :] - vel_mps[:, :, None, :]
+        speed2 = dv.square().sum(-1)
+        t_star = (-(rel * dv).sum(-1) / speed2.clamp_min(1e-9)).clamp(0.0, APPROACH_HORIZON_S)
+        key = (rel + dv * t_star[..., None]).norm(dim=-1)
+    near_d, idx = torch.topk(torch.where(eligible, key, math.inf), k, dim=-1, largest=False)
     return idx, torch.isfinite(near_d)
 
 
@@ -157,7 +176,7 @@ def encounter_features(
 
 
 def object_list(state, batch, cfg: SimConfig) -> torch.Tensor:
-    """(B, N, k, F) the k nearest active agents within range, in the ego frame.
+    """(B, N, k, F) the k nearest active agents within range (``cfg.object_ranking``), in the ego frame.
 
     Features as in ``sim.spaces.object_features(cfg)``: valid flag, relative position / range,
     relative velocity / 14 m/s, relative heading (cos, sin), class, signed gap / range, then (with
@@ -169,14 +188,15 @@ def object_list(state, batch, cfg: SimConfig) -> torch.Tensor:
     n_feat = len(object_features(cfg))
     if k <= 0:
         return torch.zeros(b, n, cfg.k_nearest, n_feat, dtype=dtype)
-    idx, valid = nearest_partners(state.pos_m, state.active, k, cfg.object_range_m)
+    vel = state.speed_mps[..., None] * torch.stack((torch.cos(state.heading_rad), torch.sin(state.heading_rad)), -1)
+    rank_vel = vel if cfg.object_ranking == "approach" else None
+    idx, valid = nearest_partners(state.pos_m, state.active, k, cfg.object_range_m, rank_vel)
 
     def gather(x):
         return gather_partners(x, idx)
 
     c, s = torch.cos(state.heading_rad)[..., None], torch.sin(state.heading_rad)[..., None]
     rel = gather(state.pos_m) - state.pos_m[:, :, None, :]
-    vel = state.speed_mps[..., None] * torch.stack((torch.cos(state.heading_rad), torch.sin(state.heading_rad)), -1)
     dv = gather(vel) - vel[:, :, None, :]
     other_heading = gather(state.heading_rad)
     other_vehicle = batch.is_vehicle[idx]

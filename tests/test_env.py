@@ -175,3 +175,19 @@ def test_lane_keeping_term_rewards_steering_back_to_the_lane_centre():
     rel = env.state.pos_m[0, 0] - env.batch.entry_xy_m[0, 0]
     final = abs(float(unit[0] * rel[1] - unit[1] * rel[0]))
     assert total + sum(gains) == pytest.approx(-w * final / 3.5, rel=1e-9)
+
+
+def test_approach_ranking_lists_the_closing_agent_first():
+    from sim.sensors import nearest_partners
+
+    # ego at the origin, still; agent 1 is 5 m away and moving away at 2 m/s; agent 2 is 20 m away
+    # and closing at 8 m/s (at the origin in 2.5 s); agent 3 is 31 m away (out of range)
+    pos = torch.tensor([[[0.0, 0.0], [5.0, 0.0], [0.0, 20.0], [31.0, 0.0]]], dtype=D)
+    vel = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [0.0, -8.0], [-20.0, 0.0]]], dtype=D)
+    active = torch.ones(1, 4, dtype=torch.bool)
+    idx, ok = nearest_partners(pos, active, 3, 30.0)
+    assert idx[0, 0].tolist()[:2] == [1, 2] and ok[0, 0].tolist() == [True, True, False]
+    idx, ok = nearest_partners(pos, active, 3, 30.0, vel)
+    assert idx[0, 0].tolist()[:2] == [2, 1] and ok[0, 0].tolist() == [True, True, False]
+    with pytest.raises(ValueError, match="object_ranking"):
+        SimConfig(object_ranking="nearest")
