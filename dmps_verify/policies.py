@@ -78,9 +78,10 @@ class LoadedPolicy:
 def load_policy(directory: str | Path, name: str = "final") -> LoadedPolicy:
     """Loads a training checkpoint (raises ``CheckpointError`` on a bad file)."""
     state, info = checkpoint.load(directory, name)
-    # Checkpoints from before the encounter features observed the 9 raw object features only, and
-    # those from before the curriculum were trained in their density throughout.
-    args = TrainArgs(**{"encounter_features": False, "curriculum": "", **info["args"]})
+    # Checkpoints from before the encounter features observed the 9 raw object features only, those
+    # from before the curriculum were trained in their density throughout, and those from before the
+    # object ranking listed the nearest agents now.
+    args = TrainArgs(**{"encounter_features": False, "curriculum": "", "object_ranking": "distance", **info["args"]})
     spec = variant_spec(args.variant)
     agents = Agents(args, info["obs_dim"], info["n_slots"], spec.discrete, spec.horizon)
     try:

@@ -90,9 +90,11 @@ class TrainArgs:
     encounter_features: bool = True
     """``SimConfig.encounter_features``: closeness and closest-approach features per listed object.
     Checkpoints written before it existed load with it off."""
-    object_ranking: str = "distance"
+    object_ranking: str = "approach"
     """``SimConfig.object_ranking``: which agents the object list holds (``distance``: the nearest now;
-    ``approach``: the nearest over the next 3 s at constant velocities)."""
+    ``approach``: the nearest over the next 3 s at constant velocities, which halved DMPS-MAPPO's
+    collisions on seed 0, docs/RESULTS.md). Checkpoints written before it existed load with
+    ``distance``."""
     dmps_latent: int = 64
     """Latent size of the shipped DMPS model (the paper's 256 is ``--dmps-latent 256``)."""
     dmps_hidden: int = 64

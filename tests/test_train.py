@@ -251,3 +251,14 @@ def test_a_longer_budget_on_resume_does_not_go_back_to_lighter_traffic(tmp_path)
     longer.restore()
     assert longer.agent_steps == 600 and longer.density_now() == "dense"  # 30% of the new budget
     assert Trainer(dataclasses.replace(args, steps=2000)).density_now() == "light"
+
+
+def test_checkpoints_without_the_object_ranking_load_with_the_nearest_now(tmp_path):
+    out = tmp_path / "m"
+    assert main(["train", "--variant", "vanilla", "--out", str(out), *TINY]) == 0
+    assert load_policy(out).cfg.object_ranking == "approach"  # the training default
+    doc = json.loads((out / "final.json").read_text())
+    del doc["info"]["args"]["object_ranking"]  # as written before the option existed
+    (out / "final.json").write_text(json.dumps(doc))
+    pol = load_policy(out)
+    assert pol.args.object_ranking == "distance" and pol.cfg.object_ranking == "distance"
