@@ -1,0 +1,78 @@
+"""Why an AM-MAPPO checkpoint's vehicles wait: the mask or the learned policy?
+
+    .venv/bin/python scripts/am_wait_diag.py CHECKPOINT_DIR DENSITY EPISODES [--seed0 S]
+
+Runs the deterministic policy and, on every active vehicle-step, recomputes the action mask to
+count the steps where every candidate is forbidden (the mask forces full braking) against those
+where the vehicle stands still (speed < 0.3 m/s) with an acceleration allowed and the policy picks
+a non-positive one. It also prints the policy's marginal distribution over the acceleration levels
+and where along their route (arc length s) the standing vehicles are. Scenarios come from the
+validation seeds (20,000,000 on) by default. A diagnostic for docs/RESULTS.md.
+"""
+
+import argparse
+
+import torch
+
+from controllers.action_mask import VEHICLE_ACCELS, action_mask, vehicle_actions
+from dmps_verify.policies import load_policy
+from dmps_verify.simulate import run_episodes, scenarios_for
+from sim.scenario import DENSITIES
+
+VALIDATION_SEED0 = 20_000_000
+STANDING_MPS = 0.3
+
+parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+parser.add_argument("folder")
+parser.add_argument("density", choices=sorted(DENSITIES))
+parser.add_argument("episodes", type=int)
+parser.add_argument("--seed0", type=int, default=VALIDATION_SEED0)
+opt = parser.parse_args()
+
+pol = load_policy(opt.folder)
+if pol.variant != "am":
+    parser.error(f"{opt.folder} is a {pol.variant!r} checkpoint; this diagnostic reads AM-MAPPO's mask")
+acts = vehicle_actions()
+n_acc = len(VEHICLE_ACCELS)
+count = {"active": 0, "all forbidden": 0, "standing, accel allowed": 0, "standing, accel allowed, picks <= 0": 0}
+marginal = torch.zeros(n_acc)
+standing_s = []
+
+
+class Probe:
+    """Wraps the policy; counts on the state it is called with, before the step."""
+
+    def __call__(self, batch, state, obs):
+        nv = int(batch.is_vehicle.sum())
+        mv, _ = action_mask(batch, state, pol.cfg)
+        action = pol(batch, state, obs)
+        active = state.active[:, :nv]
+        probs = pol.agents.actor_v.dist(obs[:, :nv], mv | ~mv.any(-1, keepdim=True)).probs
+        marginal.add_(probs.reshape(*probs.shape[:-1], n_acc, -1).sum(-1)[active].sum(0))
+        accel_ok = (mv & (acts[:, 0] > 0)).any(-1)
+        standing = active & (state.speed_mps[:, :nv] < STANDING_MPS) & accel_ok
+        count["active"] += int(active.sum())
+        count["all forbidden"] += int((active & ~mv.any(-1)).sum())
+        count["standing, accel allowed"] += int(standing.sum())
+        count["standing, accel allowed, picks <= 0"] += int((standing & (action[:, :nv, 0] <= 0)).sum())
+        standing_s.append(state.s_m[:, :nv][standing])
+        return action
+
+
+with torch.no_grad():
+    res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), Probe(), pol.cfg)
+m = res.metrics
+print(
+    f"{opt.folder} {opt.density} ({opt.episodes} episodes from seed {opt.seed0}): "
+    f"collisions {m['collision_rate']['value']:.1f}%, success {m['success_rate']['value']:.1f}%"
+)
+total = max(count["active"], 1)
+for key, value in count.items():
+    print(f"  {key}: {value} vehicle-steps ({100 * value / total:.1f}%)")
+mass = (marginal / total).tolist()
+shares = ", ".join(f"{a:+.1f}: {100 * p:.1f}%" for a, p in zip(VEHICLE_ACCELS, mass, strict=True))
+print(f"  policy's mass per acceleration level (m/s^2): {shares}")
+s = torch.cat(standing_s)
+if len(s):
+    q = torch.quantile(s, torch.tensor([0.1, 0.5, 0.9])).tolist()
+    print(f"  standing vehicles' arc length along the route, 10/50/90%: {q[0]:.1f} / {q[1]:.1f} / {q[2]:.1f} m")
