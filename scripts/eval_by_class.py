@@ -11,21 +11,15 @@ shared per class), so a model trained at one density can be run at another. ``--
 DMPS model's correction step size. A diagnostic for docs/RESULTS.md.
 """
 
-import argparse
 import dataclasses
+
+from diag_args import checkpoint_parser
 
 from dmps_verify.policies import load_policy
 from dmps_verify.simulate import run_episodes, scenarios_for
-from sim.scenario import DENSITIES
 
-VALIDATION_SEED0 = 20_000_000
-
-parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-parser.add_argument("folder")
-parser.add_argument("density", choices=sorted(DENSITIES))
-parser.add_argument("episodes", type=int)
+parser = checkpoint_parser(__doc__)
 parser.add_argument("--name", default="final")
-parser.add_argument("--seed0", type=int, default=VALIDATION_SEED0)
 parser.add_argument("--alpha", type=float, default=None)
 opt = parser.parse_args()
 

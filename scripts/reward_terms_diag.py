@@ -9,24 +9,16 @@ the vehicles' outcomes and their undiscounted reward terms summed per spawned ve
 come from the validation seeds (20,000,000 on) by default. A diagnostic for docs/RESULTS.md.
 """
 
-import argparse
-
 import torch
+from diag_args import checkpoint_parser
 
 from controllers.action_mask import VEHICLE_BRAKE_INDEX, action_mask, vehicle_actions
 from dmps_verify.policies import load_policy
 from dmps_verify.simulate import scenarios_for
 from sim.env import IntersectionEnv
 from sim.metrics import outcomes
-from sim.scenario import DENSITIES
 
-VALIDATION_SEED0 = 20_000_000
-
-parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-parser.add_argument("folder")
-parser.add_argument("density", choices=sorted(DENSITIES))
-parser.add_argument("episodes", type=int)
-parser.add_argument("--seed0", type=int, default=VALIDATION_SEED0)
+parser = checkpoint_parser(__doc__)
 opt = parser.parse_args()
 
 pol = load_policy(opt.folder)

@@ -1,0 +1,19 @@
+"""The command line the checkpoint diagnostics in scripts/ share: CHECKPOINT_DIR DENSITY EPISODES [--seed0 S]."""
+
+import argparse
+
+from sim.scenario import DENSITIES
+
+VALIDATION_SEED0 = 20_000_000
+"""First scenario seed of the validation set (the evaluation set of ``dmps-verify evaluate`` starts at
+10,000,000), so that choosing a training setting does not look at the evaluation set."""
+
+
+def checkpoint_parser(doc: str) -> argparse.ArgumentParser:
+    """A parser with the shared positional arguments and ``--seed0``; callers may add their own."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("folder")
+    parser.add_argument("density", choices=sorted(DENSITIES))
+    parser.add_argument("episodes", type=int)
+    parser.add_argument("--seed0", type=int, default=VALIDATION_SEED0)
+    return parser
