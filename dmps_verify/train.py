@@ -98,6 +98,10 @@ class TrainArgs:
     dmps_latent: int = 64
     """Latent size of the shipped DMPS model (the paper's 256 is ``--dmps-latent 256``)."""
     dmps_hidden: int = 64
+    dmps_horizon: int | None = None
+    """DMPS horizon H of ``dmps`` and ``dmps-no-grad`` (None: the variant's, 10, the paper's). At dt 0.1 s,
+    H = 10 looks 1 s ahead, less than a robot needs to stop from top speed (1.4 s) or a vehicle (1.7 s).
+    ``dmps-no-pred`` keeps H = 1: that is its ablation. Checkpoints written before it existed load with None."""
     dmps_alpha: float = 0.3
     dmps_lr: float = 1e-3
     safety_coef: float = 0.5
@@ -148,11 +152,19 @@ class TrainArgs:
         curriculum_stages(self.curriculum, self.density)  # raises on a malformed schedule
         if self.held_cost not in ("all", "ahead", "closing"):
             raise ValueError(f"TrainArgs.held_cost must be 'all', 'ahead' or 'closing', got {self.held_cost!r}")
-        spec = variant_spec(self.variant)
-        if spec.uses_dmps_model and self.rollout_len < spec.horizon + 2:
-            raise ValueError(
-                f"TrainArgs.rollout_len must be >= {spec.horizon + 2} for {self.variant} (horizon {spec.horizon} + 2)"
-            )
+        if self.dmps_horizon is not None and self.dmps_horizon < 1:
+            raise ValueError(f"TrainArgs.dmps_horizon must be >= 1 or None, got {self.dmps_horizon}")
+        spec, h = variant_spec(self.variant), model_horizon(self)
+        if spec.uses_dmps_model and self.rollout_len < h + 2:
+            raise ValueError(f"TrainArgs.rollout_len must be >= {h + 2} for {self.variant} (horizon {h} + 2)")
+
+
+def model_horizon(args: TrainArgs) -> int:
+    """The DMPS horizon H a run trains and its checkpoint runs with (``TrainArgs.dmps_horizon``)."""
+    spec = variant_spec(args.variant)
+    if args.dmps_horizon is None or spec.horizon == 1:  # dmps-no-pred's H = 1 is what it ablates
+        return spec.horizon
+    return args.dmps_horizon
 
 
 def curriculum_stages(spec: str, final: str) -> list[tuple[str, float]]:
@@ -267,7 +279,7 @@ class Trainer:
         """Index of the curriculum stage reached."""
         self.env = IntersectionEnv(self.cfg, n_v, n_r, compile=args.compile)
         self.nv = n_v
-        horizon = self.spec.horizon
+        self.horizon = horizon = model_horizon(args)
         low, high = self.env.stepper.low, self.env.stepper.high
         zero_accel = float(normalize_action(torch.zeros(1, 2), low[0], high[0])[0, 0])
         self.agents = Agents(args, self.env.obs_dim, self.env.n_slots, self.spec.discrete, horizon, zero_accel)
@@ -417,7 +429,7 @@ class Trainer:
         from sim.reward import pair_weights
         from sim.safety import closing_factor
 
-        args, h = self.args, self.spec.horizon
+        args, h = self.args, self.horizon
         snap = {k: torch.stack([sn[k] for sn in r.snaps]) for k in r.snaps[0]}  # (T+1, B, N, ...)
         t_len = len(r.snaps) - 1
         active = snap["active"][:t_len]

@@ -259,3 +259,25 @@ def test_checkpoints_without_the_object_ranking_load_with_the_nearest_now(tmp_pa
     (out / "final.json").write_text(json.dumps(doc))
     pol = load_policy(out)
     assert pol.args.object_ranking == "distance" and pol.cfg.object_ranking == "distance"
+
+
+def test_dmps_horizon_sets_h_for_dmps_and_no_grad_but_not_the_no_pred_ablation(tmp_path):
+    from dmps_verify.train import model_horizon
+
+    assert model_horizon(TrainArgs(variant="dmps")) == 10  # unset: the paper's H
+    assert model_horizon(TrainArgs(variant="dmps-no-grad", dmps_horizon=20)) == 20
+    assert model_horizon(TrainArgs(variant="dmps-no-pred", dmps_horizon=20)) == 1
+    with pytest.raises(ValueError, match="rollout_len must be >= 22"):
+        TrainArgs(variant="dmps", dmps_horizon=20, rollout_len=12)
+    with pytest.raises(ValueError, match="dmps_horizon"):
+        TrainArgs(variant="dmps", dmps_horizon=0)
+    out = tmp_path / "h4"
+    assert main(["train", "--variant", "dmps", "--out", str(out), *TINY, "--set", "dmps_horizon=4"]) == 0
+    pol = load_policy(out)
+    assert pol.agents.dmps.cfg.horizon == 4
+    obs = torch.zeros(3, pol.agents.dmps.cfg.obs_dim)
+    assert pol.agents.dmps.step_costs(obs, torch.zeros(3, 2)).shape == (3, 4)
+    doc = json.loads((out / "final.json").read_text())
+    del doc["info"]["args"]["dmps_horizon"]  # as written before the option existed
+    (out / "final.json").write_text(json.dumps(doc))
+    assert load_policy(out).agents.dmps.cfg.horizon == 10  # H has no weights of its own
