@@ -16,7 +16,7 @@ from controllers.action_mask import ROBOT_BRAKE_INDEX, VEHICLE_BRAKE_INDEX, acti
 from controllers.dmps import CorrectionResult, correct
 from controllers.variants import sim_config_for, variant_spec
 from dmps_verify import checkpoint
-from dmps_verify.train import Agents, TrainArgs, model_horizon
+from dmps_verify.train import Agents, TrainArgs
 from sim.config import SimConfig
 from sim.spaces import denormalize_action, slot_action_bounds
 
@@ -83,7 +83,7 @@ def load_policy(directory: str | Path, name: str = "final") -> LoadedPolicy:
     # object ranking listed the nearest agents now.
     args = TrainArgs(**{"encounter_features": False, "curriculum": "", "object_ranking": "distance", **info["args"]})
     spec = variant_spec(args.variant)
-    agents = Agents(args, info["obs_dim"], info["n_slots"], spec.discrete, model_horizon(args))
+    agents = Agents(args, info["obs_dim"], info["n_slots"], spec.discrete, spec.horizon)
     try:
         agents.load_state_dict(state["agents"])
     except (RuntimeError, KeyError) as exc:

@@ -159,12 +159,14 @@ class TrainArgs:
             raise ValueError(f"TrainArgs.rollout_len must be >= {h + 2} for {self.variant} (horizon {h} + 2)")
 
 
+def override_horizon(variant_horizon: int, dmps_horizon: int | None) -> int:
+    """``TrainArgs.dmps_horizon`` over a variant's H, except dmps-no-pred's H = 1, which is what it ablates."""
+    return variant_horizon if dmps_horizon is None or variant_horizon == 1 else dmps_horizon
+
+
 def model_horizon(args: TrainArgs) -> int:
     """The DMPS horizon H a run trains and its checkpoint runs with (``TrainArgs.dmps_horizon``)."""
-    spec = variant_spec(args.variant)
-    if args.dmps_horizon is None or spec.horizon == 1:  # dmps-no-pred's H = 1 is what it ablates
-        return spec.horizon
-    return args.dmps_horizon
+    return override_horizon(variant_spec(args.variant).horizon, args.dmps_horizon)
 
 
 def curriculum_stages(spec: str, final: str) -> list[tuple[str, float]]:
@@ -204,8 +206,10 @@ class Agents(nn.Module):
     def __init__(
         self, args: TrainArgs, obs_dim: int, n_slots: int, discrete: bool, horizon: int, zero_accel_norm: float = 0.0
     ):
-        """``zero_accel_norm``: a vehicle's zero acceleration in normalised units."""
+        """``horizon``: the variant's H (``VariantSpec.horizon``), which ``args.dmps_horizon`` overrides
+        (``model_horizon``); ``zero_accel_norm``: a vehicle's zero acceleration in normalised units."""
         super().__init__()
+        horizon = override_horizon(horizon, args.dmps_horizon)
         g = n_slots * N_PROPRIO
         self.discrete = discrete
         if discrete:
