@@ -35,7 +35,7 @@ from controllers.dmps import DMPSConfig, DMPSModel, correct, dmps_losses, held_a
 from controllers.policy import CategoricalActor, Critic, GaussianActor, ValueNorm
 from controllers.variants import VARIANTS, sim_config_for, variant_spec
 from dmps_verify import checkpoint
-from sim.config import SimConfig
+from sim.config import RobotParams, SimConfig, VehicleParams
 from sim.env import IntersectionEnv
 from sim.scenario import DENSITIES, generate
 from sim.spaces import PROPRIO_FEATURES, denormalize_action, normalize_action
@@ -86,6 +86,12 @@ class TrainArgs:
     """Weight of the penalty on Gaussian means outside [-1, 1], ``relu(|mu| - 1)^2``. Samples are
     clipped to the bounds, so a mean far outside them stops exploring (every sample executes the
     same bound); the penalty keeps the means near the box."""
+    discrete_init: str = "gaussian"
+    """AM-MAPPO's initial action distribution: ``gaussian`` (the continuous actors' initial Gaussians,
+    coasting at 0 m/s^2 with ``log_std_init`` / ``steer_log_std_init`` / ``robot_log_std_init``,
+    evaluated on the discrete set and normalised) or ``uniform`` (equal logits, as before the
+    option existed: the mean vehicle command is then a 1.6 m/s^2 brake and two thirds of the
+    commands steer). Only the initialisation; loading a checkpoint is unaffected."""
     lidar_beams: int = 32
     encounter_features: bool = True
     """``SimConfig.encounter_features``: closeness and closest-approach features per listed object.
@@ -146,6 +152,8 @@ class TrainArgs:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainArgs.{name} must be >= 1")
         curriculum_stages(self.curriculum, self.density)  # raises on a malformed schedule
+        if self.discrete_init not in ("gaussian", "uniform"):
+            raise ValueError(f"TrainArgs.discrete_init must be 'gaussian' or 'uniform', got {self.discrete_init!r}")
         if self.held_cost not in ("all", "ahead", "closing"):
             raise ValueError(f"TrainArgs.held_cost must be 'all', 'ahead' or 'closing', got {self.held_cost!r}")
         spec = variant_spec(self.variant)
@@ -199,6 +207,14 @@ class Agents(nn.Module):
         if discrete:
             self.actor_v = CategoricalActor(obs_dim, len(vehicle_actions()), args.hidden)
             self.actor_r = CategoricalActor(obs_dim, len(robot_actions()), args.hidden)
+            if args.discrete_init == "gaussian":
+                vp, rp = VehicleParams(), RobotParams()
+                half_accel_v = 0.5 * (vp.accel_max_mps2 - vp.accel_min_mps2)
+                v_std = (math.exp(args.log_std_init) * half_accel_v, math.exp(args.steer_log_std_init) * vp.steer_max_rad)
+                r_std = (math.exp(args.robot_log_std_init) * 0.5 * (rp.accel_max_mps2 - rp.accel_min_mps2), 1.0)
+                with torch.no_grad():
+                    self.actor_v.net[-1].bias.copy_(gaussian_logits(vehicle_actions(), v_std))
+                    self.actor_r.net[-1].bias.copy_(gaussian_logits(robot_actions(), r_std))
         else:
             # Start the vehicles coasting: the normalised action 0 is the middle of [-8, 4] m/s^2,
             # a 2 m/s^2 brake, which would make "stand still" the policy every run starts from.
@@ -217,6 +233,13 @@ class Agents(nn.Module):
             alpha=args.dmps_alpha,
         )
         self.dmps = DMPSModel(self.dmps_cfg)
+
+
+def gaussian_logits(actions: torch.Tensor, std: tuple[float, float]) -> torch.Tensor:
+    """(K,) logits of a zero-mean Gaussian with per-component ``std`` on the (K, 2) physical actions,
+    centred so that their mean is 0 (``TrainArgs.discrete_init``)."""
+    logits = -0.5 * (actions / torch.tensor(std, dtype=actions.dtype)).square().sum(-1)
+    return logits - logits.mean()
 
 
 def global_state(obs: torch.Tensor) -> torch.Tensor:

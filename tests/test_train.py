@@ -259,3 +259,26 @@ def test_checkpoints_without_the_object_ranking_load_with_the_nearest_now(tmp_pa
     (out / "final.json").write_text(json.dumps(doc))
     pol = load_policy(out)
     assert pol.args.object_ranking == "distance" and pol.cfg.object_ranking == "distance"
+
+
+def test_am_starts_from_the_continuous_actors_initial_gaussians_not_a_brake():
+    from controllers.action_mask import robot_actions, vehicle_actions
+    from dmps_verify.train import Agents
+
+    obs = torch.randn(64, 118)
+
+    def mean_command(init):
+        agents = Agents(TrainArgs(variant="am", discrete_init=init), 118, 25, True, 10)
+        with torch.no_grad():
+            pv = torch.softmax(agents.actor_v.net(obs), -1)
+            pr = torch.softmax(agents.actor_r.net(obs), -1)
+        return pv @ vehicle_actions(), pv.reshape(64, 6, 3).sum(1), pr @ robot_actions()
+
+    v, steer, r = mean_command("gaussian")
+    assert v[:, 0].abs().max() < 0.3  # coasting, as GaussianActor starts (m/s^2)
+    assert (steer[:, 1] > 0.5).all()  # straight is the likeliest steering, |0.1 rad| about a quarter each
+    assert r[:, 0].abs().max() < 0.05
+    v_uniform, _, _ = mean_command("uniform")
+    assert torch.allclose(v_uniform[:, 0], torch.tensor(-19.0 / 12.0), atol=0.05)  # the mean of the six accels
+    with pytest.raises(ValueError, match="discrete_init"):
+        TrainArgs(variant="am", discrete_init="zeros")
