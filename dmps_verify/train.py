@@ -210,7 +210,10 @@ class Agents(nn.Module):
             if args.discrete_init == "gaussian":
                 vp, rp = VehicleParams(), RobotParams()
                 half_accel_v = 0.5 * (vp.accel_max_mps2 - vp.accel_min_mps2)
-                v_std = (math.exp(args.log_std_init) * half_accel_v, math.exp(args.steer_log_std_init) * vp.steer_max_rad)
+                v_std = (
+                    math.exp(args.log_std_init) * half_accel_v,
+                    math.exp(args.steer_log_std_init) * vp.steer_max_rad,
+                )
                 r_std = (math.exp(args.robot_log_std_init) * 0.5 * (rp.accel_max_mps2 - rp.accel_min_mps2), 1.0)
                 with torch.no_grad():
                     self.actor_v.net[-1].bias.copy_(gaussian_logits(vehicle_actions(), v_std))
