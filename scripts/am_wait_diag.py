@@ -1,13 +1,15 @@
-"""Why an AM-MAPPO checkpoint's vehicles wait: the mask or the learned policy?
+"""Why an AM-MAPPO checkpoint's vehicles wait or leave the road: the mask or the learned policy?
 
     .venv/bin/python scripts/am_wait_diag.py CHECKPOINT_DIR DENSITY EPISODES [--seed0 S]
 
 Runs the deterministic policy and, on every active vehicle-step, recomputes the action mask to
 count the steps where every candidate is forbidden (the mask forces full braking) against those
 where the vehicle stands still (speed < 0.3 m/s) with an acceleration allowed and the policy picks
-a non-positive one. It also prints the policy's marginal distribution over the acceleration levels
-and where along their route (arc length s) the standing vehicles are. Scenarios come from the
-validation seeds (20,000,000 on) by default. A diagnostic for docs/RESULTS.md.
+a non-positive one, and the steps where it steers (|steering| > 0) though a straight action is
+allowed (the policy's choice) or because none is (the mask's). It also prints the policy's
+marginal distribution over the acceleration levels and where along their route (arc length s) the
+standing vehicles are. Scenarios come from the validation seeds (20,000,000 on) by default. A
+diagnostic for docs/RESULTS.md.
 """
 
 import torch
@@ -27,7 +29,14 @@ if pol.variant != "am":
     parser.error(f"{opt.folder} is a {pol.variant!r} checkpoint; this diagnostic reads AM-MAPPO's mask")
 acts = vehicle_actions()
 n_acc = len(VEHICLE_ACCELS)
-count = {"active": 0, "all forbidden": 0, "standing, accel allowed": 0, "standing, accel allowed, picks <= 0": 0}
+count = {
+    "active": 0,
+    "all forbidden": 0,
+    "standing, accel allowed": 0,
+    "standing, accel allowed, picks <= 0": 0,
+    "steers, a straight action allowed": 0,
+    "steers, no straight action allowed": 0,
+}
 marginal = torch.zeros(n_acc)
 standing_s = []
 
@@ -48,6 +57,10 @@ class Probe:
         count["all forbidden"] += int((active & ~mv.any(-1)).sum())
         count["standing, accel allowed"] += int(standing.sum())
         count["standing, accel allowed, picks <= 0"] += int((standing & (action[:, :nv, 0] <= 0)).sum())
+        steers = active & (action[:, :nv, 1].abs() > 0)
+        straight_ok = (mv & (acts[:, 1] == 0)).any(-1)
+        count["steers, a straight action allowed"] += int((steers & straight_ok).sum())
+        count["steers, no straight action allowed"] += int((steers & ~straight_ok).sum())
         standing_s.append(state.s_m[:, :nv][standing])
         return action
 
