@@ -224,16 +224,10 @@ class Agents(nn.Module):
             self.actor_v = CategoricalActor(obs_dim, len(vehicle_actions()), args.hidden)
             self.actor_r = CategoricalActor(obs_dim, len(robot_actions()), args.hidden)
             if args.discrete_init == "gaussian":
-                vp, rp = VehicleParams(), RobotParams()
-                half_accel_v = 0.5 * (vp.accel_max_mps2 - vp.accel_min_mps2)
-                v_std = (
-                    math.exp(args.log_std_init) * half_accel_v,
-                    math.exp(args.steer_log_std_init) * vp.steer_max_rad,
-                )
-                r_std = (math.exp(args.robot_log_std_init) * 0.5 * (rp.accel_max_mps2 - rp.accel_min_mps2), 1.0)
+                v_logits, r_logits = initial_discrete_logits(args)
                 with torch.no_grad():
-                    self.actor_v.net[-1].bias.copy_(gaussian_logits(vehicle_actions(), v_std))
-                    self.actor_r.net[-1].bias.copy_(gaussian_logits(robot_actions(), r_std))
+                    self.actor_v.net[-1].bias.copy_(v_logits)
+                    self.actor_r.net[-1].bias.copy_(r_logits)
         else:
             # Start the vehicles coasting: the normalised action 0 is the middle of [-8, 4] m/s^2,
             # a 2 m/s^2 brake, which would make "stand still" the policy every run starts from.
@@ -259,6 +253,18 @@ def gaussian_logits(actions: torch.Tensor, std: tuple[float, float]) -> torch.Te
     centred so that their mean is 0 (``TrainArgs.discrete_init``)."""
     logits = -0.5 * (actions / torch.tensor(std, dtype=actions.dtype)).square().sum(-1)
     return logits - logits.mean()
+
+
+def initial_discrete_logits(args: TrainArgs) -> tuple[torch.Tensor, torch.Tensor]:
+    """AM-MAPPO's initial vehicle and robot logits: the continuous actors' initial Gaussians (their
+    log stds are in normalised units, half an action range each) on the discrete action sets."""
+    vp, rp = VehicleParams(), RobotParams()
+    v_std = (
+        math.exp(args.log_std_init) * 0.5 * (vp.accel_max_mps2 - vp.accel_min_mps2),
+        math.exp(args.steer_log_std_init) * vp.steer_max_rad,
+    )
+    r_std = (math.exp(args.robot_log_std_init) * 0.5 * (rp.accel_max_mps2 - rp.accel_min_mps2), 1.0)
+    return gaussian_logits(vehicle_actions(), v_std), gaussian_logits(robot_actions(), r_std)
 
 
 def global_state(obs: torch.Tensor) -> torch.Tensor:
@@ -309,10 +315,13 @@ class Trainer:
         """Index of the curriculum stage reached."""
         self.env = IntersectionEnv(self.cfg, n_v, n_r, compile=args.compile)
         self.nv = n_v
-        self.horizon = horizon = model_horizon(args)
         low, high = self.env.stepper.low, self.env.stepper.high
         zero_accel = float(normalize_action(torch.zeros(1, 2), low[0], high[0])[0, 0])
-        self.agents = Agents(args, self.env.obs_dim, self.env.n_slots, self.spec.discrete, horizon, zero_accel)
+        self.agents = Agents(
+            args, self.env.obs_dim, self.env.n_slots, self.spec.discrete, self.spec.horizon, zero_accel
+        )
+        self.horizon = self.agents.dmps_cfg.horizon
+        """H after ``TrainArgs.dmps_horizon`` (``override_horizon``)."""
         policy_params = [p for n, p in self.agents.named_parameters() if not n.startswith("dmps.")]
         self.opt = torch.optim.Adam(policy_params, lr=args.lr, eps=1e-5)
         self.dmps_opt = torch.optim.Adam(self.agents.dmps.parameters(), lr=args.dmps_lr)

@@ -29,6 +29,7 @@ if pol.variant != "am":
     parser.error(f"{opt.folder} is a {pol.variant!r} checkpoint; this diagnostic reads AM-MAPPO's mask")
 acts = vehicle_actions()
 n_acc = len(VEHICLE_ACCELS)
+straight = acts[:, 1] == 0
 count = {
     "active": 0,
     "all forbidden": 0,
@@ -58,7 +59,7 @@ class Probe:
         count["standing, accel allowed"] += int(standing.sum())
         count["standing, accel allowed, picks <= 0"] += int((standing & (action[:, :nv, 0] <= 0)).sum())
         steers = active & (action[:, :nv, 1].abs() > 0)
-        straight_ok = (mv & (acts[:, 1] == 0)).any(-1)
+        straight_ok = (mv & straight).any(-1)
         count["steers, a straight action allowed"] += int((steers & straight_ok).sum())
         count["steers, no straight action allowed"] += int((steers & ~straight_ok).sum())
         standing_s.append(state.s_m[:, :nv][standing])
