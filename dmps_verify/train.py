@@ -115,6 +115,10 @@ class TrainArgs:
     unless ``vehicle_safety_coef`` is set."""
     vehicle_safety_coef: float | None = None
     """Weight of the predicted-cost term for vehicles (None: ``safety_coef``)."""
+    robot_safety_horizon: int | None = None
+    """Steps the robots' predicted-cost term max-pools over (None: the model's H). The correction
+    still looks the model's H ahead; only the actor's training signal is shortened (an experiment:
+    at H = 20 the full-horizon term made robots stop at their corridor entries, docs/RESULTS.md)."""
     team_progress: float = 0.0
     """Each agent's training reward also gets this times the mean progress term of the agents that
     acted in its scene (``team_credit``), so a robot that leaves a vehicle a gap shares its
@@ -162,6 +166,8 @@ class TrainArgs:
             raise ValueError(f"TrainArgs.held_cost must be 'all', 'ahead' or 'closing', got {self.held_cost!r}")
         if self.dmps_horizon is not None and self.dmps_horizon < 1:
             raise ValueError(f"TrainArgs.dmps_horizon must be >= 1 or None, got {self.dmps_horizon}")
+        if self.robot_safety_horizon is not None and self.robot_safety_horizon < 1:
+            raise ValueError(f"TrainArgs.robot_safety_horizon must be >= 1 or None, got {self.robot_safety_horizon}")
         spec, h = variant_spec(self.variant), model_horizon(self)
         if spec.uses_dmps_model and self.rollout_len < h + 2:
             raise ValueError(f"TrainArgs.rollout_len must be >= {h + 2} for {self.variant} (horizon {h} + 2)")
@@ -655,7 +661,10 @@ class Trainer:
                             mean = torch.cat((mean, torch.zeros_like(mean)), -1)
                         for p in a.dmps.parameters():
                             p.requires_grad_(False)
-                        c = a.dmps.trajectory_cost(o[sub], mean.clamp(-1, 1)).mean()
+                        h = args.robot_safety_horizon if tag == "r" else None
+                        if h is not None:
+                            h = min(h, self.horizon)
+                        c = a.dmps.trajectory_cost(o[sub], mean.clamp(-1, 1), h).mean()
                         for p in a.dmps.parameters():
                             p.requires_grad_(True)
                         coef = args.safety_coef

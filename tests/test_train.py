@@ -283,6 +283,31 @@ def test_dmps_horizon_sets_h_for_dmps_and_no_grad_but_not_the_no_pred_ablation(t
     assert load_policy(out).agents.dmps.cfg.horizon == 10  # H has no weights of its own
 
 
+def test_robot_safety_horizon_shortens_only_the_robots_actor_term(monkeypatch):
+    from controllers.dmps import DMPSModel
+
+    with pytest.raises(ValueError, match="robot_safety_horizon"):
+        TrainArgs(variant="dmps", robot_safety_horizon=0)
+    calls = []
+    original = DMPSModel.trajectory_cost
+
+    def spy(self, obs, action, horizon=None):
+        calls.append((action.shape[-1], horizon))
+        return original(self, obs, action, horizon)
+
+    tr = Trainer(TrainArgs(variant="dmps", num_envs=4, rollout_len=24, dmps_horizon=8, robot_safety_horizon=3))
+    tr.reset_all()
+    tr.update(tr.rollout())  # iteration 0 has no actor term (the model is untrained)
+    tr.iteration = 1
+    monkeypatch.setattr(DMPSModel, "trajectory_cost", spy)
+    stats = tr.update(tr.rollout())
+    # PPO passes call it once per class and minibatch; the robots' call asks for 3 of the 8 steps.
+    assert tr.horizon == 8 and calls
+    n_min = tr.args.epochs * tr.args.minibatches
+    assert calls.count((2, 3)) == n_min and calls.count((2, None)) == n_min
+    assert "r/predicted_cost" in stats
+
+
 def test_am_starts_from_the_continuous_actors_initial_gaussians_not_a_brake():
     from controllers.action_mask import robot_actions, vehicle_actions
     from dmps_verify.train import Agents
