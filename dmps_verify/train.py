@@ -6,9 +6,10 @@ clipped PPO over ``minibatches`` minibatches per class, and (DMPS variants) an u
 latent model and critic on the same rollout.
 
 DMPS feedback to the actor (the documented loss term): for the DMPS variants the actor loss
-gets ``safety_coef * mean C(o, mu(o))``, the learned trajectory cost of the policy's mean action,
-with the model frozen for that term. Its gradient is DMPS's own dC/da pushed through the actor,
-so the policy learns to propose actions that need less correction.
+gets ``safety_coef * mean relu(C(o, mu(o)) - safety_tolerance)``, the learned trajectory cost of the
+policy's mean action above a tolerance (0 by default, so the plain mean C), with the model frozen for
+that term. Its gradient is DMPS's own dC/da pushed through the actor, so the policy learns to propose
+actions that need less correction.
 """
 
 from __future__ import annotations
@@ -115,6 +116,10 @@ class TrainArgs:
     unless ``vehicle_safety_coef`` is set."""
     vehicle_safety_coef: float | None = None
     """Weight of the predicted-cost term for vehicles (None: ``safety_coef``)."""
+    safety_tolerance: float = 0.0
+    """The actor's predicted-cost term penalises only the part of C above this, ``relu(C - tol)`` per
+    sample (0: all of it, C >= 0). A frozen agent's C is far below a moving one's (docs/RESULTS.md),
+    so a tolerance leaves low-risk states to the reward and keeps the push where a collision looms."""
     robot_safety_horizon: int | None = None
     """Steps the robots' predicted-cost term max-pools over (None: the model's H). The correction
     still looks the model's H ahead; only the actor's training signal is shortened (an experiment:
@@ -166,6 +171,8 @@ class TrainArgs:
             raise ValueError(f"TrainArgs.held_cost must be 'all', 'ahead' or 'closing', got {self.held_cost!r}")
         if self.dmps_horizon is not None and self.dmps_horizon < 1:
             raise ValueError(f"TrainArgs.dmps_horizon must be >= 1 or None, got {self.dmps_horizon}")
+        if not self.safety_tolerance >= 0:
+            raise ValueError(f"TrainArgs.safety_tolerance must be >= 0, got {self.safety_tolerance}")
         if self.robot_safety_horizon is not None and self.robot_safety_horizon < 1:
             raise ValueError(f"TrainArgs.robot_safety_horizon must be >= 1 or None, got {self.robot_safety_horizon}")
         spec, h = variant_spec(self.variant), model_horizon(self)
@@ -664,14 +671,16 @@ class Trainer:
                         h = args.robot_safety_horizon if tag == "r" else None
                         if h is not None:
                             h = min(h, self.horizon)
-                        c = a.dmps.trajectory_cost(o[sub], mean.clamp(-1, 1), h).mean()
+                        cost = a.dmps.trajectory_cost(o[sub], mean.clamp(-1, 1), h)
+                        c = torch.relu(cost - args.safety_tolerance).mean()
                         for p in a.dmps.parameters():
                             p.requires_grad_(True)
                         coef = args.safety_coef
                         if tag == "v" and args.vehicle_safety_coef is not None:
                             coef = args.vehicle_safety_coef
                         loss = loss + coef * c
-                        stats[f"{tag}/predicted_cost"] = float(c.detach())
+                        stats[f"{tag}/predicted_cost"] = float(cost.detach().mean())
+                        stats[f"{tag}/penalised_cost"] = float(c.detach())
                 if not isinstance(loss, torch.Tensor):
                     continue
                 self.opt.zero_grad()

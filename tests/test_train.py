@@ -283,11 +283,13 @@ def test_dmps_horizon_sets_h_for_dmps_and_no_grad_but_not_the_no_pred_ablation(t
     assert load_policy(out).agents.dmps.cfg.horizon == 10  # H has no weights of its own
 
 
-def test_robot_safety_horizon_shortens_only_the_robots_actor_term(monkeypatch):
+def test_actor_safety_term_robot_horizon_and_tolerance(monkeypatch):
     from controllers.dmps import DMPSModel
 
     with pytest.raises(ValueError, match="robot_safety_horizon"):
         TrainArgs(variant="dmps", robot_safety_horizon=0)
+    with pytest.raises(ValueError, match="safety_tolerance"):
+        TrainArgs(variant="dmps", safety_tolerance=-0.1)
     calls = []
     original = DMPSModel.trajectory_cost
 
@@ -295,7 +297,8 @@ def test_robot_safety_horizon_shortens_only_the_robots_actor_term(monkeypatch):
         calls.append((action.shape[-1], horizon))
         return original(self, obs, action, horizon)
 
-    tr = Trainer(TrainArgs(variant="dmps", num_envs=4, rollout_len=24, dmps_horizon=8, robot_safety_horizon=3))
+    args = TrainArgs(variant="dmps", num_envs=4, rollout_len=24, dmps_horizon=8, robot_safety_horizon=3)
+    tr = Trainer(dataclasses.replace(args, safety_tolerance=1e3))  # above any C: nothing penalised
     tr.reset_all()
     tr.update(tr.rollout())  # iteration 0 has no actor term (the model is untrained)
     tr.iteration = 1
@@ -305,7 +308,8 @@ def test_robot_safety_horizon_shortens_only_the_robots_actor_term(monkeypatch):
     assert tr.horizon == 8 and calls
     n_min = tr.args.epochs * tr.args.minibatches
     assert calls.count((2, 3)) == n_min and calls.count((2, None)) == n_min
-    assert "r/predicted_cost" in stats
+    assert stats["r/predicted_cost"] > 0 and stats["v/predicted_cost"] > 0
+    assert stats["r/penalised_cost"] == 0 and stats["v/penalised_cost"] == 0
 
 
 def test_am_starts_from_the_continuous_actors_initial_gaussians_not_a_brake():
