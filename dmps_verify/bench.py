@@ -136,11 +136,24 @@ def _percentiles(samples_s: list[float]) -> dict:
     }
 
 
-def bench_dmps(shipped_latent: int = 64, shipped_hidden: int = 64, repeats: int = 300, batch: int = 256) -> dict:
+def shipped_dmps_size() -> tuple[int, int, int]:
+    """(latent, hidden, H) of the shipped DMPS-MAPPO checkpoint; (64, 64, 10) when none is shipped."""
+    from dmps_verify.checkpoint import CheckpointError
+    from dmps_verify.policies import default_policy
+
+    try:
+        cfg = default_policy().agents.dmps.cfg
+    except CheckpointError:
+        return 64, 64, 10
+    return cfg.latent_dim, cfg.hidden_dim, cfg.horizon
+
+
+def bench_dmps(shipped: tuple[int, int, int] | None = None, repeats: int = 300, batch: int = 256) -> dict:
     """Latency of one DMPS correction for a dense scene (25 agents), and batched throughput.
 
-    Sizes: the paper's preset (latent 256, hidden 256) and the shipped size. Both gradient
-    methods are timed: ``forward`` (the default, forward-mode tangents) and ``autograd``.
+    Sizes: the paper's preset (latent 256, hidden 256, H = 10) and the shipped size, ``shipped`` =
+    (latent, hidden, H), by default read from the shipped checkpoint (``shipped_dmps_size``). Both
+    gradient methods are timed: ``forward`` (the default, forward-mode tangents) and ``autograd``.
     """
     from controllers.dmps import PAPER_PRESET, DMPSConfig, DMPSModel, correct
 
@@ -149,12 +162,12 @@ def bench_dmps(shipped_latent: int = 64, shipped_hidden: int = 64, repeats: int 
     obs_b, _ = _dense_observations(batch)
     out: dict = {}
     sizes = {
-        "latent_256": (PAPER_PRESET["latent_dim"], PAPER_PRESET["hidden_dim"]),
-        "shipped": (shipped_latent, shipped_hidden),
+        "latent_256": (PAPER_PRESET["latent_dim"], PAPER_PRESET["hidden_dim"], PAPER_PRESET["horizon"]),
+        "shipped": shipped or shipped_dmps_size(),
     }
-    for key, (latent, hidden) in sizes.items():
+    for key, (latent, hidden, horizon) in sizes.items():
         torch.manual_seed(0)
-        model = DMPSModel(DMPSConfig(obs_dim=obs1.shape[-1], latent_dim=latent, hidden_dim=hidden))
+        model = DMPSModel(DMPSConfig(obs_dim=obs1.shape[-1], latent_dim=latent, hidden_dim=hidden, horizon=horizon))
         a1 = torch.zeros(obs1.shape[:-1] + (2,))
         ab = torch.zeros(obs_b.shape[:-1] + (2,))
         for method in ("forward", "autograd"):
@@ -172,12 +185,20 @@ def bench_dmps(shipped_latent: int = 64, shipped_hidden: int = 64, repeats: int 
                 thr.append(obs_b.shape[0] * obs_b.shape[1] / (time.perf_counter() - t0))
             rec = _percentiles(lat)
             rec["batched_agent_steps_per_s"] = statistics.median(thr)
-            rec.update({"latent_dim": latent, "hidden_dim": hidden, "agents": obs1.shape[1], "batch_scenes": batch})
+            rec.update(
+                {
+                    "latent_dim": latent,
+                    "hidden_dim": hidden,
+                    "horizon": horizon,
+                    "agents": obs1.shape[1],
+                    "batch_scenes": batch,
+                }
+            )
             if method == "forward":
                 out[key] = rec
             else:
                 out[f"{key}_autograd"] = rec
-    out["settings"] = {"threads": torch.get_num_threads(), "torch": torch.__version__, "horizon": 10}
+    out["settings"] = {"threads": torch.get_num_threads(), "torch": torch.__version__}
     return out
 
 

@@ -231,19 +231,26 @@ def cmd_train(args) -> int:
 
 
 def _bench_dmps(args) -> int:
-    from dmps_verify.bench import bench_dmps
+    from dmps_verify.bench import bench_dmps, shipped_dmps_size
 
-    res = bench_dmps(shipped_latent=args.shipped_latent, shipped_hidden=args.shipped_latent)
+    shipped = None
+    if args.shipped_latent is not None or args.shipped_horizon is not None:
+        latent, hidden, horizon = shipped_dmps_size()
+        if args.shipped_latent is not None:
+            latent = hidden = args.shipped_latent
+        horizon = horizon if args.shipped_horizon is None else args.shipped_horizon
+        shipped = (latent, hidden, horizon)
+    res = bench_dmps(shipped)
     if args.json:
         print(json.dumps(res))
         return 0
-    table = Table(title="bench dmps: one correction for a dense scene (25 agents), H = 10")
+    table = Table(title="bench dmps: one correction for a dense scene (25 agents)")
     for col in ("size", "gradient", "p50 ms", "p90 ms", "p99 ms", "batched agent-steps/s (B = 256)"):
         table.add_column(col)
     for key, rec in res.items():
         if key == "settings":
             continue
-        size = f"latent {rec['latent_dim']}, hidden {rec['hidden_dim']}"
+        size = f"latent {rec['latent_dim']}, hidden {rec['hidden_dim']}, H {rec['horizon']}"
         method = "autograd" if key.endswith("_autograd") else "forward-mode"
         table.add_row(
             size,
@@ -519,7 +526,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("target", choices=("sim", "dmps", "safety"))
     s.add_argument("--scenes", type=int, default=2, help="bench safety: dense scenes")
     s.add_argument("--nmpc-agents", type=int, default=8, help="bench safety: agents the NMPC is timed on")
-    s.add_argument("--shipped-latent", type=int, default=64, help="bench dmps: the shipped latent (and hidden) size")
+    s.add_argument(
+        "--shipped-latent",
+        type=int,
+        default=None,
+        help="bench dmps: the shipped latent (and hidden) size (default: the checkpoint's)",
+    )
+    s.add_argument(
+        "--shipped-horizon", type=int, default=None, help="bench dmps: the shipped H (default: the checkpoint's)"
+    )
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--batch-sizes", default="1,64,256")
     s.add_argument("--steps", type=int, default=20, help="timed steps (bench safety: consecutive states)")

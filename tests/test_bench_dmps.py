@@ -1,0 +1,16 @@
+"""`bench_dmps` times the paper's preset and the shipped checkpoint's own size, horizon included."""
+
+from dmps_verify.bench import bench_dmps, shipped_dmps_size
+from dmps_verify.policies import default_policy
+
+
+def test_bench_dmps_reports_the_shipped_checkpoints_size_and_horizon():
+    cfg = default_policy().agents.dmps.cfg
+    assert shipped_dmps_size() == (cfg.latent_dim, cfg.hidden_dim, cfg.horizon)
+    res = bench_dmps(repeats=3, batch=2)
+    shipped = res["shipped"]
+    assert (shipped["latent_dim"], shipped["hidden_dim"], shipped["horizon"]) == shipped_dmps_size()
+    assert (res["latent_256"]["latent_dim"], res["latent_256"]["horizon"]) == (256, 10)
+    for key in ("latent_256", "shipped", "latent_256_autograd", "shipped_autograd"):
+        assert 0 < res[key]["p50_ms"] <= res[key]["p99_ms"] and res[key]["batched_agent_steps_per_s"] > 0
+    assert bench_dmps((32, 32, 3), repeats=2, batch=2)["shipped"]["horizon"] == 3
