@@ -662,25 +662,7 @@ class Trainer:
                     stats[f"{tag}/entropy"] = float(ent.detach())
                     stats[f"{tag}/clip_frac"] = float(((ratio - 1).abs() > args.clip).float().mean())
                     if self.spec.uses_dmps_model and not self.spec.discrete and self.iteration > 0:
-                        sub = slice(0, args.safety_samples)
-                        mean = actor.mean(o[sub])
-                        if tag == "r":
-                            mean = torch.cat((mean, torch.zeros_like(mean)), -1)
-                        for p in a.dmps.parameters():
-                            p.requires_grad_(False)
-                        h = args.robot_safety_horizon if tag == "r" else None
-                        if h is not None:
-                            h = min(h, self.horizon)
-                        cost = a.dmps.trajectory_cost(o[sub], mean.clamp(-1, 1), h)
-                        c = torch.relu(cost - args.safety_tolerance).mean()
-                        for p in a.dmps.parameters():
-                            p.requires_grad_(True)
-                        coef = args.safety_coef
-                        if tag == "v" and args.vehicle_safety_coef is not None:
-                            coef = args.vehicle_safety_coef
-                        loss = loss + coef * c
-                        stats[f"{tag}/predicted_cost"] = float(cost.detach().mean())
-                        stats[f"{tag}/penalised_cost"] = float(c.detach())
+                        loss = loss + self.actor_safety_term(tag, actor, o, stats)
                 if not isinstance(loss, torch.Tensor):
                     continue
                 self.opt.zero_grad()
@@ -692,6 +674,26 @@ class Trainer:
         if self.spec.uses_dmps_model:
             stats.update(self.update_dmps(r))
         return stats
+
+    def actor_safety_term(self, tag: str, actor: nn.Module, obs: torch.Tensor, stats: dict) -> torch.Tensor:
+        """The class's weighted ``mean relu(C(o, mu(o)) - safety_tolerance)`` on up to ``safety_samples``
+        observations, the DMPS model frozen (module docstring); logs the mean C and the penalised part."""
+        args = self.args
+        mean = actor.mean(obs[: args.safety_samples])
+        if tag == "r":
+            mean = torch.cat((mean, torch.zeros_like(mean)), -1)
+        horizon = None
+        if tag == "r" and args.robot_safety_horizon is not None:
+            horizon = min(args.robot_safety_horizon, self.horizon)
+        model = self.agents.dmps
+        model.requires_grad_(False)
+        cost = model.trajectory_cost(obs[: args.safety_samples], mean.clamp(-1, 1), horizon)
+        model.requires_grad_(True)
+        penalised = torch.relu(cost - args.safety_tolerance).mean()
+        stats[f"{tag}/predicted_cost"] = float(cost.detach().mean())
+        stats[f"{tag}/penalised_cost"] = float(penalised.detach())
+        coef = args.vehicle_safety_coef if tag == "v" and args.vehicle_safety_coef is not None else args.safety_coef
+        return coef * penalised
 
     def update_dmps(self, r: Rollout) -> dict:
         """Latent consistency and critic regression on this rollout's sequences."""

@@ -13,11 +13,10 @@ diagnostic for docs/RESULTS.md.
 """
 
 import torch
-from diag_args import checkpoint_parser
+from diag_args import checkpoint_parser, run_and_report
 
 from controllers.action_mask import VEHICLE_ACCELS, action_mask, vehicle_actions
 from dmps_verify.policies import load_policy
-from dmps_verify.simulate import run_episodes, scenarios_for
 
 STANDING_MPS = 0.3
 
@@ -66,13 +65,7 @@ class Probe:
         return action
 
 
-with torch.no_grad():
-    res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), Probe(), pol.cfg)
-m = res.metrics
-print(
-    f"{opt.folder} {opt.density} ({opt.episodes} episodes from seed {opt.seed0}): "
-    f"collisions {m['collision_rate']['value']:.1f}%, success {m['success_rate']['value']:.1f}%"
-)
+run_and_report(opt, Probe(), pol.cfg)
 total = max(count["active"], 1)
 for key, value in count.items():
     print(f"  {key}: {value} vehicle-steps ({100 * value / total:.1f}%)")

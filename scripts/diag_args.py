@@ -17,3 +17,21 @@ def checkpoint_parser(doc: str) -> argparse.ArgumentParser:
     parser.add_argument("episodes", type=int)
     parser.add_argument("--seed0", type=int, default=VALIDATION_SEED0)
     return parser
+
+
+def run_and_report(opt: argparse.Namespace, controller, cfg, detail: str = ""):
+    """Runs ``opt.episodes`` scenarios of ``opt.density`` from ``opt.seed0`` under ``controller`` and
+    prints the shared header line (folder, scenarios, ``detail``, collisions and success); returns the
+    ``run_episodes`` result."""
+    import torch
+
+    from dmps_verify.simulate import run_episodes, scenarios_for
+
+    with torch.no_grad():
+        res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), controller, cfg)
+    m = res.metrics
+    print(
+        f"{opt.folder} {opt.density} ({opt.episodes} episodes from seed {opt.seed0}): {detail}"
+        f"collisions {m['collision_rate']['value']:.1f}%, success {m['success_rate']['value']:.1f}%"
+    )
+    return res

@@ -11,11 +11,10 @@ default. A diagnostic for docs/RESULTS.md.
 """
 
 import torch
-from diag_args import checkpoint_parser
+from diag_args import checkpoint_parser, run_and_report
 
 from controllers.variants import variant_spec
 from dmps_verify.policies import load_policy
-from dmps_verify.simulate import run_episodes, scenarios_for
 
 STANDING_MPS = 0.3
 QUANTILES = (0.25, 0.5, 0.75, 0.9, 0.99)
@@ -47,13 +46,7 @@ class Probe:
         return pol(batch, state, obs)
 
 
-with torch.no_grad():
-    res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), Probe(), pol.cfg)
-m = res.metrics
-print(
-    f"{opt.folder} {opt.density} ({opt.episodes} episodes from seed {opt.seed0}): H {pol.agents.dmps.cfg.horizon}, "
-    f"collisions {m['collision_rate']['value']:.1f}%, success {m['success_rate']['value']:.1f}%"
-)
+run_and_report(opt, Probe(), pol.cfg, f"H {pol.agents.dmps.cfg.horizon}, ")
 for name, parts in groups.items():
     values = torch.cat(parts)
     if not len(values):
