@@ -105,9 +105,6 @@ class DMPSModel(nn.Module):
         return self.step_costs(obs, action, horizon).amax(-1)
 
 
-FORWARD_MAX_AGENTS = 256
-
-
 def cost_and_grad(
     model: DMPSModel,
     obs: torch.Tensor,
@@ -118,13 +115,14 @@ def cost_and_grad(
     """C, dC/da (masked) and the per-step costs at ``action`` (normalised units).
 
     ``method="autograd"`` backpropagates through the unroll (the reference); ``"forward"``
-    carries the tangents dz_k/da alongside z_k (forward-mode, A = 2 columns), which needs no
-    graph and far fewer small ops. Both give the same gradient (tests/test_dmps.py). ``"auto"``
-    takes forward-mode for up to ``FORWARD_MAX_AGENTS`` agents (latency-bound: one scene) and
-    autograd above (throughput-bound: its large matrix products win; see docs/BENCHMARKS.md).
+    carries the tangents dz_k/da alongside z_k (forward-mode, A = 2 columns); ``"adjoint"``
+    (what ``"auto"`` takes) runs the unroll on the hidden pre-activations with the layers folded
+    together and backpropagates by hand from the maximising step only (``_cost_and_grad_adjoint``):
+    about half the multiply-adds of either and a few small ops per step. All three give the same
+    gradient (tests/test_dmps.py); docs/BENCHMARKS.md has their timings.
     """
-    if method == "auto":
-        method = "forward" if action[..., 0].numel() <= FORWARD_MAX_AGENTS else "autograd"
+    if method in ("auto", "adjoint"):
+        return _cost_and_grad_adjoint(model, obs, action, mask)
     if method == "forward":
         return _cost_and_grad_forward(model, obs, action, mask)
     if method != "autograd":
@@ -182,6 +180,67 @@ def _cost_and_grad_forward(model, obs, action, mask):
     if mask is not None:
         best_grad = best_grad * mask
     return best_cost, best_grad, torch.stack(costs, -1)
+
+
+@torch.no_grad()
+def _cost_and_grad_adjoint(model, obs, action, mask):
+    """dC/da by a hand-written backward pass over the folded unroll.
+
+    With u_k = W_iz z_k + W_ia a + b_i (the dynamics' hidden pre-activation), v_k = W_1 z_k + b_1
+    (the critic's) and h_k = tanh(u_k), the residual step z_{k+1} = z_k + W_o h_k + b_o gives
+
+        u_{k+1} = u_k + (W_iz W_o) h_k + W_iz b_o,      v_{k+1} = v_k + (W_1 W_o) h_k + W_1 b_o,
+
+    so z is never needed past z_0: one Hd x Hd product per step instead of three. The critic runs
+    once on all H states, C = c_{k*} at the maximising step k*, and the backward pass carries
+    mu_k = dC/du_k from k* down to 0 (mu_k = 0 for k >= k*):
+
+        mu_j = mu_{j+1} + (1 - h_j^2) * ((W_iz W_o)^T mu_{j+1} + [j < k*] (W_1 W_o)^T nu),
+        nu = dC/dv_{k*} = sigmoid(pre_{k*}) w_2 * (1 - tanh(v_{k*})^2),      dC/da = W_ia^T mu_0,
+
+    the subgradient of the max that forward-mode takes (the first maximum).
+    """
+    z0 = model.encoder(obs)
+    lead, zdim, n_steps = z0.shape[:-1], z0.shape[-1], model.cfg.horizon
+    z0 = z0.reshape(-1, zdim)  # (N, Z): every agent one row
+    w_in, b_in = model.dyn_in.weight, model.dyn_in.bias
+    w_iz, w_ia = w_in[:, :zdim], w_in[:, zdim:]  # (Hd, Z), (Hd, A)
+    w_o, b_o = model.dyn_out.weight, model.dyn_out.bias  # (Z, Hd)
+    lin1, lin2 = model.critic[0], model.critic[2]
+    hd = w_iz.shape[0]
+    w_uv = torch.cat((w_iz, lin1.weight))  # (Hd + Hc, Z): z to [u, v]
+    m_u = w_iz @ w_o  # (Hd, Hd): u's step
+    step_t = (w_uv @ w_o).T  # (Hd, Hd + Hc): h to the step of [u, v]
+    beta = w_uv @ b_o
+    # s_k = [u_k, v_k], one row per agent, written in place into s_all[k] (k = 0..H).
+    s_all = z0.new_empty(n_steps + 1, z0.shape[0], w_uv.shape[0])
+    torch.addmm(torch.cat((b_in, lin1.bias)), z0, w_uv.T, out=s_all[0])
+    s_all[0, :, :hd] += action.reshape(-1, action.shape[-1]) @ w_ia.T
+    slope = z0.new_empty(n_steps, z0.shape[0], hd)  # 1 - h_k^2, k = 0..H-1
+    pre = z0.new_empty(n_steps, z0.shape[0])  # the critic's pre-activation at k = 1..H
+    one = z0.new_ones(())
+    for k in range(n_steps):
+        h = torch.tanh(s_all[k, :, :hd])
+        torch.addcmul(one, h, h, value=-1.0, out=slope[k])
+        torch.addmm(s_all[k], h, step_t, out=s_all[k + 1]).add_(beta)
+        torch.mv(torch.tanh(s_all[k + 1, :, hd:]), lin2.weight[0], out=pre[k])
+    pre = pre.T + lin2.bias[0]  # (N, H)
+    costs = torch.nn.functional.softplus(pre)
+    cost, k_star = costs.max(-1)  # k_star: index of c_{k*} among k = 1..H (first maximum)
+    rows = torch.arange(z0.shape[0], device=z0.device)
+    t_star = torch.tanh(s_all[k_star + 1, rows, hd:])  # (N, Hc)
+    nu = torch.sigmoid(pre[rows, k_star])[:, None] * lin2.weight[0] * (1.0 - t_star * t_star)
+    q = nu @ step_t.T[hd:]  # (N, Hd): (W_1 W_o)^T nu
+    reach = (torch.arange(n_steps, device=z0.device)[:, None] <= k_star).to(q.dtype)[..., None]  # [j < k*]
+    mu = torch.zeros_like(q)
+    for j in range(n_steps - 1, -1, -1):
+        g = torch.addcmul(mu @ m_u, q, reach[j])
+        mu = torch.addcmul(mu, g, slope[j])
+    cost, costs = cost.view(lead), costs.view(*lead, n_steps)
+    grad = (mu @ w_ia).view(*lead, -1)  # (..., A)
+    if mask is not None:
+        grad = grad * mask
+    return cost, grad, costs
 
 
 def correct(

@@ -152,8 +152,9 @@ def bench_dmps(shipped: tuple[int, int, int] | None = None, repeats: int = 300, 
     """Latency of one DMPS correction for a dense scene (25 agents), and batched throughput.
 
     Sizes: the paper's preset (latent 256, hidden 256, H = 10) and the shipped size, ``shipped`` =
-    (latent, hidden, H), by default read from the shipped checkpoint (``shipped_dmps_size``). Both
-    gradient methods are timed: ``forward`` (the default, forward-mode tangents) and ``autograd``.
+    (latent, hidden, H), by default read from the shipped checkpoint (``shipped_dmps_size``). Every
+    gradient method is timed: ``adjoint`` (the default, under the plain keys), ``forward`` (forward-mode
+    tangents, ``*_forward``) and ``autograd`` (``*_autograd``).
     """
     from controllers.dmps import PAPER_PRESET, DMPSConfig, DMPSModel, correct
 
@@ -170,7 +171,7 @@ def bench_dmps(shipped: tuple[int, int, int] | None = None, repeats: int = 300, 
         model = DMPSModel(DMPSConfig(obs_dim=obs1.shape[-1], latent_dim=latent, hidden_dim=hidden, horizon=horizon))
         a1 = torch.zeros(obs1.shape[:-1] + (2,))
         ab = torch.zeros(obs_b.shape[:-1] + (2,))
-        for method in ("forward", "autograd"):
+        for method in ("adjoint", "forward", "autograd"):
             for _ in range(20):
                 correct(model, obs1, a1, mask, method=method)
             lat = []
@@ -192,12 +193,10 @@ def bench_dmps(shipped: tuple[int, int, int] | None = None, repeats: int = 300, 
                     "horizon": horizon,
                     "agents": obs1.shape[1],
                     "batch_scenes": batch,
+                    "method": method,
                 }
             )
-            if method == "forward":
-                out[key] = rec
-            else:
-                out[f"{key}_autograd"] = rec
+            out[key if method == "adjoint" else f"{key}_{method}"] = rec
     out["settings"] = {"threads": torch.get_num_threads(), "torch": torch.__version__}
     return out
 

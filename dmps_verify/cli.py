@@ -251,10 +251,9 @@ def _bench_dmps(args) -> int:
         if key == "settings":
             continue
         size = f"latent {rec['latent_dim']}, hidden {rec['hidden_dim']}, H {rec['horizon']}"
-        method = "autograd" if key.endswith("_autograd") else "forward-mode"
         table.add_row(
             size,
-            method,
+            rec["method"] + (" (default)" if rec["method"] == "adjoint" else ""),
             f"{rec['p50_ms']:.2f}",
             f"{rec['p90_ms']:.2f}",
             f"{rec['p99_ms']:.2f}",

@@ -1,5 +1,6 @@
 """The DMPS safety layer: gradient through the unroll, bounds, alpha = 0, training losses."""
 
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -20,7 +21,7 @@ def test_gradient_matches_finite_differences_float64():
     a = (torch.rand(5, 2, dtype=D) * 2 - 1).requires_grad_(True)
     # dC/da through the H-step unroll against central finite differences.
     assert torch.autograd.gradcheck(lambda x: model.trajectory_cost(obs, x), (a,), eps=1e-6, atol=1e-7)
-    _, grad, steps = cost_and_grad(model, obs, a.detach())  # the default, forward-mode path
+    _, grad, steps = cost_and_grad(model, obs, a.detach())  # the default (adjoint) path
     assert steps.shape == (5, 10)
     eps = 1e-6
     for i in range(2):
@@ -30,16 +31,26 @@ def test_gradient_matches_finite_differences_float64():
         assert torch.allclose(grad[:, i], fd, atol=1e-7)
 
 
-def test_forward_mode_equals_autograd():
-    model = _model()
-    obs, a = torch.randn(9, 12, dtype=D), torch.rand(9, 2, dtype=D) * 2 - 1
-    c1, g1, s1 = cost_and_grad(model, obs, a, method="autograd")
-    c2, g2, s2 = cost_and_grad(model, obs, a, method="forward")
+@pytest.mark.parametrize("method", ["forward", "adjoint"])
+@pytest.mark.parametrize("horizon", [1, 10, 20])
+def test_fast_gradients_equal_autograd(method, horizon):
+    model = _model(horizon=horizon)
+    obs, a = torch.randn(60, 12, dtype=D), torch.rand(60, 2, dtype=D) * 2 - 1
+    mask = torch.tensor([1.0, 0.0], dtype=D)
+    c1, g1, s1 = cost_and_grad(model, obs, a, mask, method="autograd")
+    c2, g2, s2 = cost_and_grad(model, obs, a, mask, method=method)
     assert torch.allclose(c1, c2, atol=1e-12) and torch.allclose(s1, s2, atol=1e-12)
     assert torch.allclose(g1, g2, atol=1e-10)
-    # Batched over (B, N) leading dimensions too.
-    obs3, a3 = obs.reshape(3, 3, 12), a.reshape(3, 3, 2)
-    assert torch.allclose(cost_and_grad(model, obs3, a3)[1], g2.reshape(3, 3, 2), atol=1e-10)
+    assert (g2[:, 1] == 0).all() and (g2[:, 0] != 0).all()
+    if horizon > 1:  # the maximising step varies over the agents, so the backward pass is exercised at several
+        assert s1.argmax(-1).unique().numel() > 1
+    # Batched over (B, N) leading dimensions, and a single unbatched agent.
+    obs3, a3 = obs.reshape(6, 10, 12), a.reshape(6, 10, 2)
+    c3, g3, s3 = cost_and_grad(model, obs3, a3, mask, method=method)
+    assert c3.shape == (6, 10) and s3.shape == (6, 10, horizon)
+    assert torch.allclose(g3, g1.reshape(6, 10, 2), atol=1e-10)
+    c4, g4, _ = cost_and_grad(model, obs[0], a[0], mask, method=method)
+    assert c4.shape == () and g4.shape == (2,) and torch.allclose(g4, g1[0], atol=1e-10)
 
 
 def test_alpha_zero_is_identity():
