@@ -251,7 +251,7 @@ def bench_safety(
 ) -> dict:
     """Per-decision latency of every safety layer on the same dense states, in one run.
 
-    - ``dmps``: one agent's correction (forward-mode dC/da through the H = 10 unroll);
+    - ``dmps``: one agent's correction (the default dC/da, `controllers.dmps.cost_and_grad`, with the shipped H);
       ``dmps_scene`` corrects all 25 agents of a scene in one call.
     - ``cbf_osqp``: building the QP and solving it with the per-agent OSQP instance, warm-started
       from that agent's previous step (as in the closed-loop shield). The rows of a scene are built
