@@ -191,9 +191,10 @@ def _cost_and_grad_adjoint(model, obs, action, mask):
 
         u_{k+1} = u_k + (W_iz W_o) h_k + W_iz b_o,      v_{k+1} = v_k + (W_1 W_o) h_k + W_1 b_o,
 
-    so z is never needed past z_0: one Hd x Hd product per step instead of three. The critic runs
-    once on all H states, C = c_{k*} at the maximising step k*, and the backward pass carries
-    mu_k = dC/du_k from k* down to 0 (mu_k = 0 for k >= k*):
+    so z is never needed past z_0: one Hd x (Hd + Hc) product per step for [u, v] instead of three
+    products through z. c_k = softplus(w_2^T tanh(v_k) + b_2) is read at every step, C = c_{k*} at the
+    maximising step k*, and the backward pass carries mu_k = dC/du_k from k* down to 0 (mu_k = 0 for
+    k >= k*), one Hd x Hd product per step:
 
         mu_j = mu_{j+1} + (1 - h_j^2) * ((W_iz W_o)^T mu_{j+1} + [j < k*] (W_1 W_o)^T nu),
         nu = dC/dv_{k*} = sigmoid(pre_{k*}) w_2 * (1 - tanh(v_{k*})^2),      dC/da = W_ia^T mu_0,

@@ -9,6 +9,7 @@ run per shipped training seed; a method-level figure is the mean and std over tr
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import itertools
 import json
@@ -65,16 +66,35 @@ def _aggregate(per_seed: list[dict]) -> dict:
     return out
 
 
+def source_digest(source: str) -> str:
+    """What a source file's fingerprint covers: its syntax tree without docstrings (comments are never in
+    it), so that editing prose leaves the cached evaluations valid while any change to the code does not.
+    ``ast.dump``'s format belongs to the Python version, so another version recomputes (only conservative)."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree, include_attributes=False)
+
+
 def code_fingerprint() -> str:
     """sha256 over the sources an evaluation rollout runs (sim/, controllers/, and the policy loader
-    and episode runner): a cached evaluation is reused only while none of them has changed."""
+    and episode runner), each as ``source_digest``: a cached evaluation is reused only while none of
+    them has changed."""
     root = Path(__file__).resolve().parent.parent
     files = sorted([*(root / "sim").glob("*.py"), *(root / "controllers").glob("*.py")])
     files += [root / "dmps_verify" / "policies.py", root / "dmps_verify" / "simulate.py"]
     h = hashlib.sha256()
     for f in files:
         h.update(f.relative_to(root).as_posix().encode())
-        h.update(f.read_bytes())
+        h.update(source_digest(f.read_text()).encode())
     return h.hexdigest()
 
 

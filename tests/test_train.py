@@ -333,3 +333,16 @@ def test_am_starts_from_the_continuous_actors_initial_gaussians_not_a_brake():
     assert torch.allclose(v_uniform[:, 0], torch.tensor(-19.0 / 12.0), atol=0.05)  # the mean of the six accels
     with pytest.raises(ValueError, match="discrete_init"):
         TrainArgs(variant="am", discrete_init="zeros")
+
+
+def test_fingerprint_ignores_prose_but_not_code():
+    from dmps_verify.evaluate import source_digest
+
+    base = 'def f(x):\n    """Doubles."""\n    return 2 * x  # twice\n'
+    same = 'def f(x):\n    """Twice x,\n    reworded."""\n\n    return 2 * x\n'
+    assert source_digest(base) == source_digest(same)
+    assert source_digest(base) != source_digest(base.replace("2 * x", "3 * x"))
+    assert source_digest(base) != source_digest(base.replace("(x)", "(x, y=1)"))
+    # A string that is not a docstring is code.
+    assert source_digest('x = 1\n"a"\n') != source_digest('x = 1\n"b"\n')
+    assert source_digest('"""Module doc."""\nx = 1\n') == source_digest("x = 1\n")
