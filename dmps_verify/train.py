@@ -679,7 +679,8 @@ class Trainer:
         """The class's weighted ``mean relu(C(o, mu(o)) - safety_tolerance)`` on up to ``safety_samples``
         observations, the DMPS model frozen (module docstring); logs the mean C and the penalised part."""
         args = self.args
-        mean = actor.mean(obs[: args.safety_samples])
+        obs = obs[: args.safety_samples]
+        mean = actor.mean(obs)
         if tag == "r":
             mean = torch.cat((mean, torch.zeros_like(mean)), -1)
         horizon = None
@@ -687,7 +688,7 @@ class Trainer:
             horizon = min(args.robot_safety_horizon, self.horizon)
         model = self.agents.dmps
         model.requires_grad_(False)
-        cost = model.trajectory_cost(obs[: args.safety_samples], mean.clamp(-1, 1), horizon)
+        cost = model.trajectory_cost(obs, mean.clamp(-1, 1), horizon)
         model.requires_grad_(True)
         penalised = torch.relu(cost - args.safety_tolerance).mean()
         stats[f"{tag}/predicted_cost"] = float(cost.detach().mean())
