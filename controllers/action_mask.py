@@ -4,9 +4,10 @@ constant-velocity prediction that forbids actions predicted to collide.
 For each agent and each candidate action held for ``horizon`` steps, the ego is rolled out with
 its true dynamics (bicycle or path motion) while the k nearest other agents move at constant
 velocity. Footprints are covered by discs: three along a vehicle, one for a robot. A candidate
-is forbidden when any ego disc comes within ``margin_m`` of any other disc at a checked step.
-When every candidate is forbidden the agent brakes fully (steering straight), which is always
-in the set.
+is forbidden when any ego disc comes within ``margin_m`` of any other disc at a checked step, or,
+for a vehicle, when its predicted footprint comes within ``edge_margin_m`` of a road edge (leaving
+the road ends a vehicle as a collision does). When every candidate is forbidden the agent brakes
+fully (steering straight), which is always in the set.
 """
 
 from __future__ import annotations
@@ -19,15 +20,18 @@ import torch
 
 from sim.config import SimConfig
 from sim.dynamics import vehicle_step
+from sim.map import ROAD_EDGE_Y_M
 from sim.sensors import gather_partners, nearest_partners
 
 VEHICLE_ACCELS = (-8.0, -4.0, -2.0, 0.0, 1.5, 3.0)
-VEHICLE_STEERS = (-0.1, 0.0, 0.1)
+VEHICLE_STEERS = (-0.1, -0.03, 0.0, 0.03, 0.1)
+"""Steering angles, rad. At 13.9 m/s, 0.03 rad turns a vehicle at 0.14 rad/s (lane keeping) and 0.1 rad
+at 0.48 rad/s (a lane change in about 2 s)."""
 ROBOT_ACCELS = (-1.0, 0.0, 1.0)
 
 
 def vehicle_actions() -> torch.Tensor:
-    """(18, 2) physical (accel, steer); index 3 of the steers-major order is full brake, straight."""
+    """(30, 2) physical (accel, steer), accelerations major: index a * 5 + s."""
     return torch.tensor(list(itertools.product(VEHICLE_ACCELS, VEHICLE_STEERS)))
 
 
@@ -36,7 +40,7 @@ def robot_actions() -> torch.Tensor:
     return torch.tensor([[a, 0.0] for a in ROBOT_ACCELS])
 
 
-VEHICLE_BRAKE_INDEX = 1  # (-8.0, 0.0)
+VEHICLE_BRAKE_INDEX = VEHICLE_STEERS.index(0.0)  # (-8.0, 0.0): the first acceleration, straight
 ROBOT_BRAKE_INDEX = 0
 
 
@@ -48,6 +52,8 @@ class MaskParams:
     """Check every n-th predicted step."""
     k_nearest: int = 6
     margin_m: float = 0.3
+    edge_margin_m: float = 0.2
+    """Least predicted clearance of a vehicle's footprint from the road edge, m."""
 
 
 def disc_offsets(is_vehicle: torch.Tensor, cfg: SimConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -87,16 +93,44 @@ def action_mask(batch, state, cfg: SimConfig, params: MaskParams = MaskParams())
     o_off, o_rad = off[idx], rad[idx]  # (B, N, k, 3), (B, N, k)
     o_dir = torch.stack((torch.cos(o_hd), torch.sin(o_hd)), -1)
 
+    # Discs of a box at offsets a_i along its heading: the squared gap between ego disc i and other disc j
+    # is |d + a_i e - b_j o|^2 = |d|^2 + a_i^2 + b_j^2 + 2 a_i d.e - 2 b_j d.o - 2 a_i b_j e.o, with d the
+    # centre difference and e, o the unit headings. Pairs whose centres are farther apart than both disc
+    # covers' bounding radii cannot hit, so the (i, j) grid is formed only for the remaining pairs.
+    bound = off.abs().amax(-1) + rad  # (N,) bounding radius of each slot's disc cover
+    o_bound = bound[idx]  # (B, N, k)
+
     def forbidden(ego_pos, ego_hd, t_s, rows):
         """ego_pos (B, n', K, 2), ego_hd (B, n', K) at time t_s; rows: slot slice of the egos."""
-        e_dir = torch.stack((torch.cos(ego_hd), torch.sin(ego_hd)), -1)
-        e_disc = ego_pos[..., None, :] + off[rows][None, :, None, :, None] * e_dir[..., None, :]  # (B,n',K,3,2)
         op = o_pos[:, rows] + o_vel[:, rows] * t_s  # (B, n', k, 2)
-        o_disc = op[..., None, :] + o_off[:, rows][..., None] * o_dir[:, rows][..., None, :]  # (B,n',k,3,2)
-        gap = (e_disc[:, :, :, None, :, None, :] - o_disc[:, :, None, :, None, :, :]).norm(dim=-1)
-        reach = rad[rows][None, :, None, None, None, None] + o_rad[:, rows][:, :, None, :, None, None] + params.margin_m
-        hit = (gap < reach).flatten(-2).any(-1)  # (B, n', K, k)
-        return (hit & near_ok[:, rows][:, :, None, :]).any(-1)
+        d = ego_pos[:, :, :, None, :] - op[:, :, None, :, :]  # (B, n', K, k, 2)
+        dd = (d * d).sum(-1)
+        reach = rad[rows][None, :, None] + o_rad[:, rows] + params.margin_m  # (B, n', k)
+        far = (bound[rows][None, :, None] + o_bound[:, rows] + params.margin_m) ** 2  # (B, n', k)
+        close = (dd < far[:, :, None, :]) & near_ok[:, rows][:, :, None, :]
+        bi, ri, ki, ji = close.nonzero(as_tuple=True)
+        d = d[bi, ri, ki, ji]  # (M, 2)
+        hd = ego_hd[bi, ri, ki]
+        e_dir = torch.stack((torch.cos(hd), torch.sin(hd)), -1)
+        od = o_dir[:, rows][bi, ri, ji]
+        de, do, eo = (d * e_dir).sum(-1), (d * od).sum(-1), (e_dir * od).sum(-1)
+        a = off[rows][ri][:, :, None]  # (M, 3, 1) ego offsets
+        bo = o_off[:, rows][bi, ri, ji][:, None, :]  # (M, 1, 3) other offsets
+        g2 = dd[bi, ri, ki, ji][:, None, None] + a * a + bo * bo + 2.0 * a * de[:, None, None]
+        g2 = g2 - 2.0 * bo * do[:, None, None] - 2.0 * a * bo * eo[:, None, None]
+        r = reach[bi, ri, ji]
+        hit = torch.zeros_like(close)
+        hit[bi, ri, ki, ji] = g2.flatten(1).amin(-1) < r * r
+        return hit.any(-1)
+
+    hv, wv = 0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m
+    edge_y = ROAD_EDGE_Y_M - params.edge_margin_m
+
+    def off_road(ego_pos, ego_hd):
+        """Vehicles' predicted footprints past the road edge: the box's extent across the road is
+        hl |sin h| + hw |cos h| about its centre."""
+        extent = hv * torch.sin(ego_hd).abs() + wv * torch.cos(ego_hd).abs()
+        return ego_pos[..., 1].abs() + extent > edge_y
 
     masks = []
     for rows, acts in ((slice(0, nv), vehicle_actions()), (slice(nv, n), robot_actions())):
@@ -122,5 +156,7 @@ def action_mask(batch, state, cfg: SimConfig, params: MaskParams = MaskParams())
                 sp = v_next
             if step % params.check_every == 0:
                 bad = bad | forbidden(pos, hd, step * cfg.dt_s, rows)
+                if is_veh_rows:
+                    bad = bad | off_road(pos, hd)
         masks.append(~bad)
     return masks[0], masks[1]

@@ -313,7 +313,7 @@ def test_actor_safety_term_robot_horizon_and_tolerance(monkeypatch):
 
 
 def test_am_starts_from_the_continuous_actors_initial_gaussians_not_a_brake():
-    from controllers.action_mask import robot_actions, vehicle_actions
+    from controllers.action_mask import VEHICLE_ACCELS, VEHICLE_STEERS, robot_actions, vehicle_actions
     from dmps_verify.train import Agents
 
     obs = torch.randn(64, 118)
@@ -323,11 +323,12 @@ def test_am_starts_from_the_continuous_actors_initial_gaussians_not_a_brake():
         with torch.no_grad():
             pv = torch.softmax(agents.actor_v.net(obs), -1)
             pr = torch.softmax(agents.actor_r.net(obs), -1)
-        return pv @ vehicle_actions(), pv.reshape(64, 6, 3).sum(1), pr @ robot_actions()
+        return pv @ vehicle_actions(), pv.reshape(64, len(VEHICLE_ACCELS), -1).sum(1), pr @ robot_actions()
 
     v, steer, r = mean_command("gaussian")
     assert v[:, 0].abs().max() < 0.3  # coasting, as GaussianActor starts (m/s^2)
-    assert (steer[:, 1] > 0.5).all()  # straight is the likeliest steering, |0.1 rad| about a quarter each
+    assert (steer.argmax(-1) == VEHICLE_STEERS.index(0.0)).all()  # straight is the likeliest steering
+    assert (steer[:, 0] < steer[:, 1]).all()  # and the widest angles the least likely
     assert r[:, 0].abs().max() < 0.05
     v_uniform, _, _ = mean_command("uniform")
     assert torch.allclose(v_uniform[:, 0], torch.tensor(-19.0 / 12.0), atol=0.05)  # the mean of the six accels
