@@ -55,7 +55,7 @@ def reference_mask(batch, state, cfg, params):
                             y = box_corners(pos, hd, half[i])[:, 1]
                             mask[b, r, a] &= bool(y.abs().max() <= ROAD_EDGE_Y_M - params.edge_margin_m)
                         e_disc = pos + off[i][:, None] * torch.stack((hd.cos(), hd.sin()))
-                        for j, valid in zip(idx[b, i], ok[b, i]):
+                        for j, valid in zip(idx[b, i], ok[b, i], strict=True):
                             if not valid:
                                 continue
                             h = state.heading_rad[b, j]
