@@ -46,11 +46,13 @@ ROBOT_BRAKE_INDEX = 0
 
 @dataclass(frozen=True)
 class MaskParams:
-    horizon: int = 12
-    """Steps predicted (1.2 s)."""
+    horizon: int = 20
+    """Steps predicted (2 s: a vehicle at 50 km/h needs 1.74 s to stop at 8 m/s^2)."""
     check_every: int = 2
     """Check every n-th predicted step."""
-    k_nearest: int = 6
+    k_nearest: int = 24
+    """Partners checked, nearest first (24: every other agent of a dense scene). Six missed most of the
+    robots that AM-MAPPO's vehicles hit (docs/RESULTS.md, eleventh session)."""
     margin_m: float = 0.3
     edge_margin_m: float = 0.2
     """Least predicted clearance of a vehicle's footprint from the road edge, m."""
