@@ -76,10 +76,12 @@ def dense_state(steps: int, seeds=(20_000_000, 20_000_001)):
     return env
 
 
-@pytest.mark.parametrize("steps", [60, 110])
-def test_pruned_mask_equals_the_direct_reference(steps):
+@pytest.mark.parametrize(
+    ("steps", "params"),
+    [(60, MaskParams()), (110, MaskParams()), (110, MaskParams(horizon=12, k_nearest=6, margin_m=0.5))],
+)
+def test_pruned_mask_equals_the_direct_reference(steps, params):
     env = dense_state(steps)
-    params = MaskParams()
     mv, mr = action_mask(env.batch, env.state, env.cfg, params)
     rv, rr = reference_mask(env.batch, env.state, env.cfg, params)
     assert torch.equal(mv, rv) and torch.equal(mr, rr)
