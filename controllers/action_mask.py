@@ -31,7 +31,7 @@ ROBOT_ACCELS = (-1.0, 0.0, 1.0)
 
 
 def vehicle_actions() -> torch.Tensor:
-    """(30, 2) physical (accel, steer), accelerations major: index a * 5 + s."""
+    """(30, 2) physical (accel, steer), accelerations major: index a * len(VEHICLE_STEERS) + s."""
     return torch.tensor(list(itertools.product(VEHICLE_ACCELS, VEHICLE_STEERS)))
 
 
