@@ -7,8 +7,9 @@ collides in the same step with the most negative signed distance). For each coll
 each look-back (0.5, 1, 2, 3 s before the hit) it reports how often the partner was in the agent's
 object list (the ``k_nearest`` listed agents, ranked as the checkpoint's ``object_ranking``), and, for
 a DMPS checkpoint, the learned trajectory cost C of the nominal action and the size of the
-correction. Split by the pair's classes (a vehicle hitting a robot, a robot hitting a vehicle, ...).
-A diagnostic for docs/RESULTS.md.
+correction; also the agent's speed and (continuous variants) its nominal acceleration command in
+normalised units (-1: full braking). Split by the pair's classes (a vehicle hitting a robot, a robot
+hit by a vehicle, ...). A diagnostic for docs/RESULTS.md.
 """
 
 from collections import defaultdict
@@ -39,6 +40,7 @@ obs = env.reset(scenarios)
 b, n = env.state.status.shape
 k = min(cfg.k_nearest, n - 1)
 listed, active, cost, push, status, pos, head = [], [], [], [], [], [], []
+speed, command = [], []
 with torch.no_grad():
     while not bool(env.done().all()):
         st = env.state
@@ -46,8 +48,11 @@ with torch.no_grad():
         rank_vel = vel if cfg.object_ranking == "approach" else None
         idx, valid = nearest_partners(st.pos_m, st.active, k, cfg.object_range_m, rank_vel)
         listed.append(torch.where(valid, idx, -1))
+        speed.append(st.speed_mps.clone())
         active.append(st.active.clone())
         action = pol(env.batch, st, obs)
+        if not variant_spec(pol.variant).discrete:
+            command.append(pol.nominal(obs, n_v)[..., 0])
         if uses_model:
             nominal = pol.nominal(obs, n_v)
             cost.append(pol.agents.dmps.trajectory_cost(obs, nominal))
@@ -64,7 +69,7 @@ listed_t = torch.stack(listed)  # (T, B, N, k): before step t
 active_t = torch.stack(active)  # (T, B, N): before step t
 half = env.batch.half_extent_m
 is_v = env.batch.is_vehicle
-kinds = {(True, False): "vehicle hits robot", (False, True): "robot hits vehicle"}
+kinds = {(True, False): "vehicle hits robot", (False, True): "robot hit by vehicle"}
 kinds |= {(True, True): "vehicle-vehicle", (False, False): "robot-robot"}
 stats: dict[str, dict] = defaultdict(lambda: defaultdict(list))
 for bi in range(b):
@@ -90,6 +95,9 @@ for bi in range(b):
                 s[f"C {back}"].append(float(cost[tb][bi, i]))
             if push:
                 s[f"push {back}"].append(float(push[tb][bi, i]))
+            s[f"speed {back}"].append(float(speed[tb][bi, i]))
+            if command:
+                s[f"command {back}"].append(float(command[tb][bi, i]))
 
 print(f"{opt.folder} {opt.density}, {opt.episodes} episodes from seed {opt.seed0}, ", end="")
 print(f"k {cfg.k_nearest}, {cfg.object_ranking}")
@@ -106,5 +114,9 @@ for kind, s in sorted(stats.items()):
         if s.get(f"push {back}"):
             p = torch.tensor(s[f"push {back}"])
             part += f", push median {p.median():.3f}"
+        part += f", speed median {torch.tensor(s[f'speed {back}']).median():.2f} m/s"
+        if s.get(f"command {back}"):
+            c = torch.tensor(s[f"command {back}"])
+            part += f", accel command median {c.median():+.2f} (at -1: {100 * (c <= -0.999).float().mean():.0f}%)"
         parts.append(part)
     print(f"  {kind} ({len(s['count'])} agents): " + "; ".join(parts))
