@@ -4,19 +4,23 @@
 # (default 2, one thread each: on this 2-core machine two single-thread runs give about twice the
 # agent-steps/s of one two-thread run), resuming whatever is already there (a run whose final
 # checkpoint has the budget is skipped). Safe to stop and start again. Each run's wall-clock time
-# is appended to runs/train_times.tsv and its log goes to runs/train_logs/<variant>_seed<k>.log.
-#   STEPS (default 2e7 agent-steps), SEEDS (default "0 1 2"), VARIANTS (default all six),
+# is appended to runs/train_times.tsv and its log goes to runs/train_logs/<OUT_ROOT>_<variant>_seed<k>.log
+# (OUT_ROOT with / as _, so two matrices trained side by side keep their logs apart).
+# The defaults are the settings of the shipped models (docs/RESULTS.md).
+#   STEPS (default 1.5e7 agent-steps), SEEDS (default "0 1 2"), VARIANTS (default all six),
 #   PARALLEL (default 2), NUM_ENVS (default 32), OUT_ROOT (default dmps_verify/models),
-#   SET (default empty: space-separated NAME=VALUE training settings, each passed as --set NAME=VALUE).
+#   SET (default empty: space-separated NAME=VALUE training settings, each passed as --set NAME=VALUE),
+#   DMPS_SET (default "dmps_horizon=20 safety_tolerance=0.05": added to SET for the three DMPS variants).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-export STEPS=${STEPS:-20000000}
+export STEPS=${STEPS:-15000000}
 SEEDS=${SEEDS:-"0 1 2"}
 VARIANTS=${VARIANTS:-"dmps vanilla rs am dmps-no-pred dmps-no-grad"}
 PARALLEL=${PARALLEL:-2}
 export NUM_ENVS=${NUM_ENVS:-32}
 export OUT_ROOT=${OUT_ROOT:-dmps_verify/models}
 export SET=${SET:-}
+export DMPS_SET=${DMPS_SET-"dmps_horizon=20 safety_tolerance=0.05"}
 mkdir -p runs/train_logs
 
 run_one() {
@@ -33,10 +37,13 @@ PY
   fi
   local start item
   local extra=()
-  for item in $SET; do extra+=(--set "$item"); done
+  local settings=$SET
+  case $variant in dmps*) settings="$SET $DMPS_SET" ;; esac
+  for item in $settings; do extra+=(--set "$item"); done
+  local log="runs/train_logs/${OUT_ROOT//\//_}_${variant}_seed${seed}.log"
   start=$(date +%s)
   OMP_NUM_THREADS=1 .venv/bin/dmps-verify train --variant "$variant" --seed "$seed" --steps "$STEPS" \
-    --num-envs "$NUM_ENVS" --out "$out" --compile --resume "${extra[@]}" > "runs/train_logs/${variant}_seed${seed}.log" 2>&1
+    --num-envs "$NUM_ENVS" --out "$out" --compile --resume "${extra[@]}" > "$log" 2>&1
   printf '%s\t%s\t%s\t%s\n' "$variant" "$seed" "$STEPS" "$(( $(date +%s) - start ))" >> runs/train_times.tsv
   rm -f "$out/latest.safetensors" "$out/latest.json"  # ship the weights only; resume state is not needed
   rm -rf "$out/tb"
