@@ -307,6 +307,80 @@ class Rollout:
     """Per step (and once after the last): the physical state the held-action targets start from."""
 
 
+def held_action_costs(
+    cfg: SimConfig,
+    batch,
+    agent: torch.Tensor,
+    ego: dict[str, torch.Tensor],
+    phys: torch.Tensor,
+    others_at: Callable[[int], tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]],
+    horizon: int,
+    held_cost: str = "closing",
+    cost_scale: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ground-truth costs at steps 1..H of S agents, each holding K physical actions.
+
+    The agent moves under the simulator's own dynamics with the action held; the others are wherever
+    ``others_at`` puts them (``Trainer.held_targets``: their recorded trajectories).
+
+    Args:
+        batch: the scenario batch (slot classes and footprints); agent: (S,) slot of each agent.
+        ego: the agents' state now, (S, ...) each: ``pos``, ``heading``, ``speed``, ``s`` (arc length),
+            ``entry`` and ``route_heading`` (a robot's straight path).
+        phys: (S, K, 2) held physical actions.
+        others_at: k -> (pos (S, N, 2), heading (S, N), present (S, N), ok (S,)): every slot at step k,
+            which of them count, and whether step k exists at all.
+        held_cost: ``closing``, ``ahead`` or ``all`` (``TrainArgs.held_cost``).
+
+    Returns:
+        target (S, K, H), times ``cost_scale``, and valid (S, K, H).
+    """
+    from sim.dynamics import path_pose, path_step, vehicle_step
+    from sim.geometry import signed_distance
+    from sim.reward import pair_weights
+    from sim.safety import closing_factor
+
+    i, k_n = agent, phys.shape[1]
+    n_s = len(i)
+    vc, rc = cfg.vehicle, cfg.robot
+    pos = ego["pos"][:, None].expand(-1, k_n, -1)
+    hd = ego["heading"][:, None].expand(-1, k_n)
+    v = ego["speed"][:, None].expand(-1, k_n)
+    s_arc = ego["s"][:, None].expand(-1, k_n)
+    entry, rhd = ego["entry"][:, None], ego["route_heading"][:, None]
+    veh = batch.is_vehicle[i]  # (S,)
+    half = batch.half_extent_m
+    w_all, d_all = pair_weights(batch.is_vehicle, cfg.reward, pos.dtype)
+    w, d_safe = w_all[i], d_all[i]  # (S, N)
+    v_ref = torch.where(veh, 0.5 * vc.speed_max_mps, 0.5 * rc.speed_max_mps)  # (S,) as sim.safety
+    target = torch.zeros(n_s, k_n, horizon)
+    valid = torch.zeros(n_s, k_n, horizon, dtype=torch.bool)
+    for k in range(1, horizon + 1):
+        pv, hv, vv = vehicle_step(pos, hd, v, phys[..., 0], phys[..., 1], vc.wheelbase_m, vc.speed_max_mps, cfg.dt_s)
+        sr, vr = path_step(s_arc, v, phys[..., 0], rc.speed_max_mps, cfg.dt_s)
+        pr = path_pose(entry, rhd, sr)
+        m = veh[:, None]
+        pos = torch.where(m[..., None], pv, pr)
+        hd = torch.where(m, hv, rhd.expand(-1, k_n))
+        v = torch.where(m, vv, vr)
+        s_arc = torch.where(m, s_arc, sr)
+        o_pos, o_heading, others, ok = others_at(k)
+        e_ego = torch.stack((torch.cos(hd), torch.sin(hd)), -1)  # (S, K, 2)
+        rel = o_pos[:, None] - pos[:, :, None]  # (S, K, N, 2)
+        if held_cost == "ahead":  # only agents whose centre is in front of the ego's
+            pair_w = ((rel * e_ego[:, :, None]).sum(-1) >= 0.0).float()
+        elif held_cost == "closing":  # sim.safety's kappa with the held motion
+            pair_w = closing_factor(rel, (v[..., None] * e_ego)[:, :, None], v_ref[:, None, None])
+        else:
+            pair_w = torch.ones(n_s, k_n, half.shape[0])
+        box = (pos[:, :, None], hd[:, :, None], half[i][:, None, None])
+        sd = signed_distance(*box, o_pos[:, None], o_heading[:, None], half[None, None])  # (S, K, N)
+        cost = torch.where(others[:, None], pair_w * w[:, None] * torch.relu(1.0 - sd / d_safe[:, None]), 0.0)
+        target[..., k - 1] = cost.amax(-1) * cost_scale
+        valid[..., k - 1] = ok[:, None].expand(-1, k_n)
+    return target, valid
+
+
 class Trainer:
     def __init__(self, args: TrainArgs):
         self.args = args
@@ -476,11 +550,6 @@ class Trainer:
         each step is the simulator's safety cost (``sim.safety``) of the agent's box against the
         others' boxes. Returns obs (S, O), held (S, K, 2), target (S, K, H), valid (S, K, H).
         """
-        from sim.dynamics import path_pose, path_step, vehicle_step
-        from sim.geometry import signed_distance
-        from sim.reward import pair_weights
-        from sim.safety import closing_factor
-
         args, h = self.args, self.horizon
         snap = {k: torch.stack([sn[k] for sn in r.snaps]) for k in r.snaps[0]}  # (T+1, B, N, ...)
         t_len = len(r.snaps) - 1
@@ -507,54 +576,18 @@ class Trainer:
         veh = self.env.is_vehicle[i]  # (S,)
         held[..., 1] = torch.where(veh[:, None], held[..., 1], 0.0)
         phys = denormalize_action(held, self.low[i][:, None], self.high[i][:, None])  # (S, K, 2)
-        vc, rc = self.cfg.vehicle, self.cfg.robot
-        pos = snap["pos"][t, b, i][:, None].expand(-1, k_n, -1)
-        hd = snap["heading"][t, b, i][:, None].expand(-1, k_n)
-        v = snap["speed"][t, b, i][:, None].expand(-1, k_n)
-        s_arc = snap["s"][t, b, i][:, None].expand(-1, k_n)
-        entry, rhd = snap["entry"][t, b, i][:, None], snap["route_heading"][t, b, i][:, None]
-        half = self.env.batch.half_extent_m
-        w_all, d_all = pair_weights(self.env.is_vehicle, self.cfg.reward, pos.dtype)
-        w, d_safe = w_all[i], d_all[i]  # (S, N)
-        v_ref = torch.where(veh, 0.5 * vc.speed_max_mps, 0.5 * rc.speed_max_mps)  # (S,) as sim.safety
         slots = torch.arange(self.env.n_slots)
-        target = torch.zeros(n_s, k_n, h)
-        valid = torch.zeros(n_s, k_n, h, dtype=torch.bool)
-        for k in range(1, h + 1):
-            pv, hv, vv = vehicle_step(
-                pos, hd, v, phys[..., 0], phys[..., 1], vc.wheelbase_m, vc.speed_max_mps, self.cfg.dt_s
-            )
-            sr, vr = path_step(s_arc, v, phys[..., 0], rc.speed_max_mps, self.cfg.dt_s)
-            pr = path_pose(entry, rhd, sr)
-            m = veh[:, None]
-            pos = torch.where(m[..., None], pv, pr)
-            hd = torch.where(m, hv, rhd.expand(-1, k_n))
-            v = torch.where(m, vv, vr)
-            s_arc = torch.where(m, s_arc, sr)
+
+        def others_at(k: int):
             tk = (t + k).clamp_max(t_len)
-            ok_t = (t + k) <= t_len
-            same_ep = snap["episode"][tk, b] == snap["episode"][t, b]
-            others = snap["active"][tk, b] & (slots[None] != i[:, None])  # (S, N)
-            others = others & (ok_t & same_ep)[:, None]
-            e_ego = torch.stack((torch.cos(hd), torch.sin(hd)), -1)  # (S, K, 2)
-            rel = snap["pos"][tk, b][:, None] - pos[:, :, None]  # (S, K, N, 2)
-            if args.held_cost == "ahead":  # only agents whose centre is in front of the ego's
-                pair_w = ((rel * e_ego[:, :, None]).sum(-1) >= 0.0).float()
-            elif args.held_cost == "closing":  # sim.safety's kappa with the held motion
-                pair_w = closing_factor(rel, (v[..., None] * e_ego)[:, :, None], v_ref[:, None, None])
-            else:
-                pair_w = torch.ones(n_s, k_n, self.env.n_slots)
-            sd = signed_distance(
-                pos[:, :, None],
-                hd[:, :, None],
-                half[i][:, None, None],
-                snap["pos"][tk, b][:, None],
-                snap["heading"][tk, b][:, None],
-                half[None, None],
-            )  # (S, K, N)
-            cost = torch.where(others[:, None], pair_w * w[:, None] * torch.relu(1.0 - sd / d_safe[:, None]), 0.0)
-            target[..., k - 1] = cost.amax(-1) * args.dmps_cost_scale
-            valid[..., k - 1] = (ok_t & same_ep)[:, None].expand(-1, k_n)
+            ok = ((t + k) <= t_len) & (snap["episode"][tk, b] == snap["episode"][t, b])  # (S,)
+            present = snap["active"][tk, b] & (slots[None] != i[:, None]) & ok[:, None]
+            return snap["pos"][tk, b], snap["heading"][tk, b], present, ok
+
+        ego = {key: snap[key][t, b, i] for key in ("pos", "heading", "speed", "s", "entry", "route_heading")}
+        target, valid = held_action_costs(
+            self.cfg, self.env.batch, i, ego, phys, others_at, h, args.held_cost, args.dmps_cost_scale
+        )
         obs = torch.stack(r.obs)[t, b, i]
         return obs, held, target, valid
 
