@@ -58,9 +58,9 @@ with torch.no_grad():
         active.append(st.active.clone())
         action = pol(env.batch, st, obs)
         if not variant_spec(pol.variant).discrete:
-            command.append(pol.nominal(obs, n_v)[..., 0])
-        if uses_model:
             nominal = pol.nominal(obs, n_v)
+            command.append(nominal[..., 0])
+        if uses_model:
             before.append((obs, nominal, st.pos_m.clone(), st.heading_rad.clone(), st.s_m.clone()))
             cost.append(pol.agents.dmps.trajectory_cost(obs, nominal))
             if pol.last_correction is not None:

@@ -62,12 +62,7 @@ def losses(model: DMPSModel, idx: torch.Tensor) -> tuple[float, float, float]:
     with torch.no_grad():
         plain = float(held_action_loss(model, obs[idx], held[idx], target[idx], valid[idx], contrast_weight=0.0))
         both = float(held_action_loss(model, obs[idx], held[idx], target[idx], valid[idx], contrast_weight=1.0))
-        z = model.encoder(obs[idx])[:, None].expand(-1, held.shape[1], -1)
-        preds = []
-        for _ in range(target.shape[-1]):
-            z = model.step(z, held[idx])
-            preds.append(model.critic(z)[..., 0])
-        pred_c = torch.stack(preds, -1).amax(-1)  # (S, K) trajectory cost C
+        pred_c = model.trajectory_cost(obs[idx][:, None].expand(-1, held.shape[1], -1), held[idx])  # (S, K)
         true_c = torch.where(valid[idx], target[idx], 0.0).amax(-1)
         d_pred = (pred_c - pred_c.mean(1, keepdim=True)).flatten()
         d_true = (true_c - true_c.mean(1, keepdim=True)).flatten()
