@@ -136,6 +136,15 @@ class TrainArgs:
     """Gradient steps of the latent model and critic per iteration."""
     held_samples: int = 512
     """Agent states per iteration whose held-action costs are simulated (DMPS variants; 0: off)."""
+    held_buffer: int = 0
+    """Held-action states kept across iterations, a first-in first-out replay the critic is fitted
+    on (0: only this iteration's ``held_samples``). A target is the simulator's cost along recorded
+    traffic, a fact about that state whatever the policy is now, so old ones stay valid. With 512
+    fresh states and one gradient step per iteration the shipped critic saw each state once, and
+    fitted on held-out states it followed the true action differences with correlation 0.3-0.6
+    (docs/RESULTS.md, twelfth session)."""
+    held_batch: int = 1024
+    """States drawn from the replay for each gradient step of the critic (with ``held_buffer``)."""
     held_actions: int = 4
     """Held actions per sampled state: the executed one and random ones, uniform on the box."""
     dmps_cost_scale: float = 1.0
@@ -169,6 +178,10 @@ class TrainArgs:
             raise ValueError(f"TrainArgs.discrete_init must be 'gaussian' or 'uniform', got {self.discrete_init!r}")
         if self.held_cost not in ("all", "ahead", "closing"):
             raise ValueError(f"TrainArgs.held_cost must be 'all', 'ahead' or 'closing', got {self.held_cost!r}")
+        if self.held_buffer < 0 or self.held_batch < 1:
+            raise ValueError(
+                f"TrainArgs: held_buffer must be >= 0 and held_batch >= 1, got {self.held_buffer}, {self.held_batch}"
+            )
         if self.dmps_horizon is not None and self.dmps_horizon < 1:
             raise ValueError(f"TrainArgs.dmps_horizon must be >= 1 or None, got {self.dmps_horizon}")
         if not self.safety_tolerance >= 0:
@@ -418,6 +431,8 @@ class Trainer:
         self.agent_steps = 0
         self.next_scenario = 0
         self.history: list[dict] = []
+        self.held_replay: tuple[torch.Tensor, ...] | None = None
+        """The held-action replay (``TrainArgs.held_buffer``): obs, held, target, valid."""
         self.wall_s = 0.0
         self.episode_stats = {"agents": 0, "collided": 0, "finished": 0, "return_sum": 0.0}
         self.episode_id = torch.zeros(args.num_envs, dtype=torch.long)
@@ -747,11 +762,26 @@ class Trainer:
         obs, acts, target, valid = obs[:, cols], acts[:, cols], target[:, cols], valid[:, cols]
         out = {}
         held = self.held_targets(r) if r.snaps else None
+        if held is not None and self.args.held_buffer > 0:
+            old = self.held_replay
+            self.held_replay = (
+                held
+                if old is None
+                else tuple(torch.cat(pair)[-self.args.held_buffer :] for pair in zip(old, held, strict=True))
+            )
+            out["dmps/held_replay"] = len(self.held_replay[0])
+        if held is not None:
+            out["dmps/held_states"] = len(held[0])
         for _ in range(self.args.dmps_passes):
             losses = dmps_losses(self.agents.dmps, obs, acts, target, valid)
             total = losses["total"]
             if held is not None:
-                losses["held"] = held_action_loss(self.agents.dmps, *held)
+                fit = held
+                if self.held_replay is not None:
+                    n_r = len(self.held_replay[0])
+                    pick = torch.randperm(n_r, generator=self.gen)[: self.args.held_batch]
+                    fit = tuple(x[pick] for x in self.held_replay)
+                losses["held"] = held_action_loss(self.agents.dmps, *fit)
                 total = total + self.args.held_coef * losses["held"]
             self.dmps_opt.zero_grad()
             total.backward()
@@ -769,13 +799,16 @@ class Trainer:
 
     # --- checkpoints
     def state(self) -> dict:
-        return {
+        state = {
             "agents": self.agents.state_dict(),
             "opt": self.opt.state_dict(),
             "dmps_opt": self.dmps_opt.state_dict(),
             "gen": self.gen.get_state(),
             "torch_rng": torch.get_rng_state(),
         }
+        if self.held_replay is not None:
+            state["held_replay"] = dict(zip(HELD_FIELDS, self.held_replay, strict=True))
+        return state
 
     def info(self) -> dict:
         return {
@@ -805,6 +838,8 @@ class Trainer:
         self.dmps_opt.load_state_dict(state["dmps_opt"])
         self.gen.set_state(state["gen"])
         torch.set_rng_state(state["torch_rng"])
+        if "held_replay" in state:
+            self.held_replay = tuple(state["held_replay"][k] for k in HELD_FIELDS)
         for key in ("iteration", "agent_steps", "next_scenario", "wall_s", "history", "episode_stats"):
             setattr(self, key, info[key])
         self.stage = info.get("stage", 0)  # checkpoints from before it: derived from the budget again
@@ -815,6 +850,9 @@ class Trainer:
                 f"({'; '.join(changed)}), or train into a new --out"
             )
 
+
+HELD_FIELDS = ("obs", "held", "target", "valid")
+"""The held-action replay's tensors, in ``held_action_loss``'s argument order."""
 
 RESUMABLE_CHANGES = frozenset({"steps", "out", "compile", "checkpoint_every"})
 """Settings a run may be resumed with changed: a longer budget, a moved folder, compilation and the

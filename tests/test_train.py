@@ -347,3 +347,27 @@ def test_fingerprint_ignores_prose_but_not_code():
     # A string that is not a docstring is code.
     assert source_digest('x = 1\n"a"\n') != source_digest('x = 1\n"b"\n')
     assert source_digest('"""Module doc."""\nx = 1\n') == source_digest("x = 1\n")
+
+
+def test_held_action_replay_keeps_the_newest_states_and_survives_a_resume(tmp_path):
+    out = tmp_path / "replay"
+    replay = ["--set", "held_buffer=150", "--set", "held_samples=64", "--set", "held_batch=100"]
+    args = ["train", "--variant", "dmps", "--seed", "2", "--out", str(out), "--set", "dmps_horizon=4", *replay]
+    assert main([*args, *TINY]) == 0
+    history = json.loads((out / "final.json").read_text())["info"]["history"]
+    fresh = [row["dmps/held_states"] for row in history]
+    assert all(n <= 64 for n in fresh) and sum(fresh) > 150
+    cumulative = torch.tensor(fresh).cumsum(0).clamp_max(150).tolist()
+    assert [row["dmps/held_replay"] for row in history] == cumulative  # first in, first out, capped
+    tr = Trainer(TrainArgs(**json.loads((out / "latest.json").read_text())["info"]["args"]))
+    tr.restore()
+    obs, held, target, valid = tr.held_replay
+    assert len(obs) == len(held) == len(target) == len(valid) == 150 and valid.dtype == torch.bool
+    assert target.shape[1:] == (4, 4) and target[valid].min() >= 0
+    # The newest states sit at the end: one more iteration drops the oldest and keeps the rest.
+    tr.reset_all()
+    stats = tr.update(tr.rollout())
+    n = stats["dmps/held_states"]
+    assert 0 < n <= 64 and torch.equal(tr.held_replay[0][: 150 - n], obs[n:])
+    with pytest.raises(ValueError, match="held_buffer"):
+        TrainArgs(variant="dmps", held_buffer=-1)
