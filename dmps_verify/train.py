@@ -38,6 +38,8 @@ from controllers.variants import VARIANTS, sim_config_for, variant_spec
 from dmps_verify import checkpoint
 from sim.config import RobotParams, SimConfig, VehicleParams
 from sim.env import IntersectionEnv
+from sim.geometry import box_corners
+from sim.map import ROAD_EDGE_Y_M
 from sim.scenario import DENSITIES, generate
 from sim.spaces import PROPRIO_FEATURES, denormalize_action, normalize_action
 
@@ -155,6 +157,15 @@ class TrainArgs:
     held-action targets and the rollout targets alike), ``all`` (the plain separation cost; with
     it the actor's predicted-cost term pushed agents away from their followers: docs/RESULTS.md)
     or ``ahead`` (held-action targets count only agents whose centre is in front: an experiment)."""
+    road_cost: float = 0.0
+    """Weight of a road-edge term in the DMPS critic's ground truth, held-action and rollout targets
+    alike (``road_edge_cost``; 0: off, the shipped models). The simulator's safety cost counts
+    only other agents, so a critic trained on it learns that steering away from them is safe even
+    off the road: with the held-action replay the correction steered 28% of the vehicles off
+    (docs/RESULTS.md, thirteenth session). The reference controllers bound the road edge too."""
+    road_margin_m: float = 0.5
+    """Gap between a vehicle's outermost corner and the road edge under which the road-edge term
+    starts, m. A vehicle centred in an outer lane has 0.8 m."""
     held_coef: float = 1.0
     """Weight of the held-action critic loss (``controllers.dmps.held_action_loss``)."""
     fixed_push: float = 0.5
@@ -181,6 +192,10 @@ class TrainArgs:
         if self.held_buffer < 0 or self.held_batch < 1:
             raise ValueError(
                 f"TrainArgs: held_buffer must be >= 0 and held_batch >= 1, got {self.held_buffer}, {self.held_batch}"
+            )
+        if self.road_cost < 0 or not self.road_margin_m > 0:
+            raise ValueError(
+                f"TrainArgs: road_cost must be >= 0 and road_margin_m > 0, got {self.road_cost}, {self.road_margin_m}"
             )
         if self.dmps_horizon is not None and self.dmps_horizon < 1:
             raise ValueError(f"TrainArgs.dmps_horizon must be >= 1 or None, got {self.dmps_horizon}")
@@ -320,6 +335,16 @@ class Rollout:
     """Per step (and once after the last): the physical state the held-action targets start from."""
 
 
+def road_edge_cost(
+    pos: torch.Tensor, heading: torch.Tensor, half: torch.Tensor, weight: float, margin_m: float
+) -> torch.Tensor:
+    """``weight * relu(1 - gap / margin_m)`` of vehicle boxes, with ``gap`` the distance from the box's
+    outermost corner to the road edge (|y| = ``ROAD_EDGE_Y_M``; negative once a corner is off the road,
+    where ``sim.step`` ends the vehicle). pos (..., 2), heading (...), half (..., 2) -> (...)."""
+    corner_y = box_corners(pos, heading, half)[..., 1].abs().amax(-1)
+    return weight * torch.relu(1.0 - (ROAD_EDGE_Y_M - corner_y) / margin_m)
+
+
 def held_action_costs(
     cfg: SimConfig,
     batch,
@@ -330,6 +355,8 @@ def held_action_costs(
     horizon: int,
     held_cost: str = "closing",
     cost_scale: float = 1.0,
+    road_cost: float = 0.0,
+    road_margin_m: float = 0.5,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Ground-truth costs at steps 1..H of S agents, each holding K physical actions.
 
@@ -344,6 +371,7 @@ def held_action_costs(
         others_at: k -> (pos (S, N, 2), heading (S, N), present (S, N), ok (S,)): every slot at step k,
             which of them count, and whether step k exists at all.
         held_cost: ``closing``, ``ahead`` or ``all`` (``TrainArgs.held_cost``).
+        road_cost, road_margin_m: a vehicle's cost is at least ``road_edge_cost`` (``TrainArgs.road_cost``).
 
     Returns:
         target (S, K, H), times ``cost_scale``, and valid (S, K, H).
@@ -389,7 +417,11 @@ def held_action_costs(
         box = (pos[:, :, None], hd[:, :, None], half[i][:, None, None])
         sd = signed_distance(*box, o_pos[:, None], o_heading[:, None], half[None, None])  # (S, K, N)
         cost = torch.where(others[:, None], pair_w * w[:, None] * torch.relu(1.0 - sd / d_safe[:, None]), 0.0)
-        target[..., k - 1] = cost.amax(-1) * cost_scale
+        step_cost = cost.amax(-1)
+        if road_cost > 0:
+            road = road_edge_cost(pos, hd, half[i][:, None], road_cost, road_margin_m)
+            step_cost = torch.where(veh[:, None], torch.maximum(step_cost, road), step_cost)
+        target[..., k - 1] = step_cost * cost_scale
         valid[..., k - 1] = ok[:, None].expand(-1, k_n)
     return target, valid
 
@@ -512,6 +544,13 @@ class Trainer:
             act, phys, exec_norm, logp, value, glob, masks, corrected = self.act(obs)
             res = self.env.step(phys)
             acted = res.acted
+            cost = res.info.safety_cost
+            if self.spec.uses_dmps_model and self.args.road_cost > 0:  # before any scene is reset below
+                st = self.env.state
+                road = road_edge_cost(
+                    st.pos_m, st.heading_rad, self.env.batch.half_extent_m, self.args.road_cost, self.args.road_margin_m
+                )
+                cost = torch.where(self.env.is_vehicle, torch.maximum(cost, road), cost)
             reward = res.reward
             if self.args.team_progress:
                 reward = team_credit(reward, res.terms["progress"], acted, self.args.team_progress)
@@ -527,7 +566,7 @@ class Trainer:
                 self.ep_return[i] = 0.0
             for lst, v in zip(
                 (r.obs, r.glob, r.act, r.exec_norm, r.logp, r.value, r.reward, r.acted, r.valid_next, r.cost),
-                (obs, glob, act, exec_norm, logp, value, reward, acted, valid_next, res.info.safety_cost),
+                (obs, glob, act, exec_norm, logp, value, reward, acted, valid_next, cost),
                 strict=True,
             ):
                 lst.append(v)
@@ -601,7 +640,17 @@ class Trainer:
 
         ego = {key: snap[key][t, b, i] for key in ("pos", "heading", "speed", "s", "entry", "route_heading")}
         target, valid = held_action_costs(
-            self.cfg, self.env.batch, i, ego, phys, others_at, h, args.held_cost, args.dmps_cost_scale
+            self.cfg,
+            self.env.batch,
+            i,
+            ego,
+            phys,
+            others_at,
+            h,
+            args.held_cost,
+            args.dmps_cost_scale,
+            args.road_cost,
+            args.road_margin_m,
         )
         obs = torch.stack(r.obs)[t, b, i]
         return obs, held, target, valid

@@ -371,3 +371,47 @@ def test_held_action_replay_keeps_the_newest_states_and_survives_a_resume(tmp_pa
     assert 0 < n <= 64 and torch.equal(tr.held_replay[0][: 150 - n], obs[n:])
     with pytest.raises(ValueError, match="held_buffer"):
         TrainArgs(variant="dmps", held_buffer=-1)
+
+
+def test_road_edge_term_charges_a_vehicle_that_steers_off_the_road_and_nothing_in_its_lane():
+    from dmps_verify.train import held_action_costs, road_edge_cost
+
+    half = torch.tensor([[2.35, 0.95]])
+    at = lambda y, h=0.0: float(road_edge_cost(torch.tensor([[0.0, y]]), torch.tensor([h]), half, 1.0, 0.5)[0])  # noqa: E731
+    assert at(5.25) == 0.0 and at(-5.25) == 0.0  # centred in an outer lane: 0.8 m to the edge
+    assert 0.0 < at(5.6) < at(5.85) < 1.0 < at(6.1)  # 0.45, 0.2, -0.05 m: the last is off the road
+    assert at(5.25, 0.2) > 0.0  # turned towards the edge, the front corner is near it
+
+    # Held actions of a vehicle eastbound in the outer lane (y = -5.25), alone: straight on costs
+    # nothing; steering right, towards the edge at y = -7, costs once it nears the edge.
+    tr = Trainer(TrainArgs(variant="dmps", steps=1000, num_envs=1))
+    tr.reset_all()  # slot 0 is a vehicle
+    n = tr.env.n_slots
+    zero = torch.zeros(1)
+    ego = {
+        "pos": torch.tensor([[0.0, -5.25]]),
+        "heading": zero,
+        "speed": torch.tensor([10.0]),
+        "s": zero,
+        "entry": torch.zeros(1, 2),
+        "route_heading": zero,
+    }
+    steer = tr.cfg.vehicle.steer_max_rad
+    phys = torch.tensor([[[0.0, 0.0], [0.0, -steer]]])
+
+    def nobody(k: int):  # no other agent present at any step
+        return (
+            torch.zeros(1, n, 2),
+            torch.zeros(1, n),
+            torch.zeros(1, n, dtype=torch.bool),
+            torch.ones(1, dtype=torch.bool),
+        )
+
+    costs = {
+        w: held_action_costs(tr.cfg, tr.env.batch, torch.tensor([0]), ego, phys, nobody, 10, road_cost=w)
+        for w in (0.0, 1.0)
+    }
+    assert float(costs[0.0][0].abs().max()) == 0.0  # the simulator's cost counts other agents only
+    target, valid = costs[1.0]
+    assert valid.all() and float(target[0, 0].max()) == 0.0
+    assert float(target[0, 1, 0]) < float(target[0, 1, -1]) and float(target[0, 1].max()) > 1.0  # off the road
