@@ -149,6 +149,11 @@ class TrainArgs:
     """States drawn from the replay for each gradient step of the critic (with ``held_buffer``)."""
     held_actions: int = 4
     """Held actions per sampled state: the executed one and random ones, uniform on the box."""
+    held_steering: str = "random"
+    """Steering of the random held actions: ``random`` (uniform on the box, like the acceleration) or
+    ``executed`` (the executed one, so only the acceleration varies between a state's held actions).
+    A steering angle held for H = 20 steps at speed leaves the lane, and a critic that learnt this
+    well enough steered the correction off the road (docs/RESULTS.md, thirteenth session)."""
     dmps_cost_scale: float = 1.0
     """The critic learns this multiple of the simulator's safety cost (a larger scale moves its
     softplus output off the flat part near zero, where dC/da is damped)."""
@@ -193,6 +198,8 @@ class TrainArgs:
             raise ValueError(
                 f"TrainArgs: held_buffer must be >= 0 and held_batch >= 1, got {self.held_buffer}, {self.held_batch}"
             )
+        if self.held_steering not in ("random", "executed"):
+            raise ValueError(f"TrainArgs.held_steering must be 'random' or 'executed', got {self.held_steering!r}")
         if self.road_cost < 0 or not self.road_margin_m > 0:
             raise ValueError(
                 f"TrainArgs: road_cost must be >= 0 and road_margin_m > 0, got {self.road_cost}, {self.road_margin_m}"
@@ -626,7 +633,10 @@ class Trainer:
         t, b, i = pick[:, 0], pick[:, 1], pick[:, 2]
         n_s, k_n = len(pick), args.held_actions
         held = torch.rand(n_s, k_n, 2, generator=self.gen) * 2.0 - 1.0
-        held[:, 0] = torch.stack(r.exec_norm)[t, b, i]
+        executed = torch.stack(r.exec_norm)[t, b, i]  # (S, 2)
+        held[:, 0] = executed
+        if args.held_steering == "executed":
+            held[..., 1] = executed[:, None, 1]
         veh = self.env.is_vehicle[i]  # (S,)
         held[..., 1] = torch.where(veh[:, None], held[..., 1], 0.0)
         phys = denormalize_action(held, self.low[i][:, None], self.high[i][:, None])  # (S, K, 2)

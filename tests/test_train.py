@@ -415,3 +415,22 @@ def test_road_edge_term_charges_a_vehicle_that_steers_off_the_road_and_nothing_i
     target, valid = costs[1.0]
     assert valid.all() and float(target[0, 0].max()) == 0.0
     assert float(target[0, 1, 0]) < float(target[0, 1, -1]) and float(target[0, 1].max()) > 1.0  # off the road
+
+
+def test_held_steering_executed_varies_only_the_acceleration_between_held_actions():
+    args = TrainArgs(variant="dmps", steps=10**6, num_envs=4, rollout_len=14, held_samples=96, seed=3)
+    tr = Trainer(args)
+    tr.reset_all()
+    for _ in range(3):  # into traffic
+        roll = tr.rollout()
+    held = {}
+    for mode in ("random", "executed"):
+        tr.args = dataclasses.replace(args, held_steering=mode)
+        tr.gen.manual_seed(5)
+        held[mode] = tr.held_targets(roll)[1]  # (S, K, 2)
+    rnd, exe = held["random"], held["executed"]
+    assert torch.equal(rnd[..., 0], exe[..., 0]) and torch.equal(rnd[:, 0], exe[:, 0])  # same draws, same executed
+    assert (exe[..., 1] == exe[:, :1, 1]).all()  # one steering per state: the executed one
+    assert (rnd[..., 1] != rnd[:, :1, 1]).any()
+    with pytest.raises(ValueError, match="held_steering"):
+        TrainArgs(variant="dmps", held_steering="zero")
