@@ -171,6 +171,11 @@ class TrainArgs:
     road_margin_m: float = 0.5
     """Gap between a vehicle's outermost corner and the road edge under which the road-edge term
     starts, m. A vehicle centred in an outer lane has 0.8 m."""
+    effective_nominal: bool = False
+    """DMPS variants: the sampled acceleration is clipped to what the dynamics can do at the agent's
+    speed (``effective_action``) before the safety layer, and recorded so. An agent at top speed
+    commanding more sits where the true cost is flat in the command, and there the correction found
+    no brake (docs/RESULTS.md, thirteenth session). False: the shipped models."""
     held_coef: float = 1.0
     """Weight of the held-action critic loss (``controllers.dmps.held_action_loss``)."""
     fixed_push: float = 0.5
@@ -342,6 +347,19 @@ class Rollout:
     """Per step (and once after the last): the physical state the held-action targets start from."""
 
 
+def effective_action(
+    a: torch.Tensor, low: torch.Tensor, high: torch.Tensor, speed: torch.Tensor, speed_max: torch.Tensor, dt: float
+) -> torch.Tensor:
+    """Normalised actions (..., 2) with the acceleration clipped to ``[-v / dt, (v_max - v) / dt]``.
+
+    The dynamics clamp the speed to ``[0, v_max]``, so any command beyond these moves the agent exactly
+    as the clipped one does, for one step and for a command held over the horizon. Beyond them the
+    simulator's cost is flat in the command, and a critic's dC/da there is noise."""
+    phys = denormalize_action(a, low, high)
+    acc = torch.minimum(torch.maximum(phys[..., 0], -speed / dt), (speed_max - speed) / dt)
+    return normalize_action(torch.stack((acc, phys[..., 1]), -1), low, high)
+
+
 def road_edge_cost(
     pos: torch.Tensor, heading: torch.Tensor, half: torch.Tensor, weight: float, margin_m: float
 ) -> torch.Tensor:
@@ -466,6 +484,7 @@ class Trainer:
         self.dmps_opt = torch.optim.Adam(self.agents.dmps.parameters(), lr=args.dmps_lr)
         self.low, self.high = self.env.stepper.low, self.env.stepper.high
         self.mask = (self.high > self.low).float()  # (N, 2) used components
+        self.speed_max = torch.where(self.env.is_vehicle, self.cfg.vehicle.speed_max_mps, self.cfg.robot.speed_max_mps)
         self.iteration = 0
         self.agent_steps = 0
         self.next_scenario = 0
@@ -520,6 +539,10 @@ class Trainer:
         logp = torch.cat((dv.log_prob(sv).sum(-1), dr.log_prob(sr).sum(-1)), 1)
         act = torch.cat((sv, torch.cat((sr, torch.zeros_like(sr)), -1)), 1)  # (B, N, 2) normalised
         exec_norm = act.clamp(-1.0, 1.0)
+        if self.args.effective_nominal and self.spec.uses_dmps_model:
+            st = self.env.state
+            eff = effective_action(exec_norm, self.low, self.high, st.speed_mps, self.speed_max, self.cfg.dt_s)
+            exec_norm = torch.where(st.active[..., None], eff, exec_norm)
         corrected = None
         if self.spec.correction != "none":
             exec_norm, corrected = self._safety(obs, exec_norm)

@@ -434,3 +434,40 @@ def test_held_steering_executed_varies_only_the_acceleration_between_held_action
     assert (rnd[..., 1] != rnd[:, :1, 1]).any()
     with pytest.raises(ValueError, match="held_steering"):
         TrainArgs(variant="dmps", held_steering="zero")
+
+
+def test_effective_action_moves_the_agent_exactly_as_the_command_it_replaces():
+    from dmps_verify.train import effective_action
+    from sim.config import SimConfig
+    from sim.dynamics import path_step, vehicle_step
+    from sim.spaces import denormalize_action, slot_action_bounds
+
+    cfg = SimConfig()
+    is_vehicle = torch.tensor([True, True, True, False, False])
+    low, high = slot_action_bounds(cfg, is_vehicle)
+    vmax = torch.where(is_vehicle, cfg.vehicle.speed_max_mps, cfg.robot.speed_max_mps)
+    speed = torch.stack((vmax[0], vmax[0] - 0.05, torch.tensor(0.0), vmax[3], torch.tensor(0.0)))
+    a = torch.tensor([[1.0, 0.3], [1.0, -0.2], [-1.0, 0.0], [0.8, 0.0], [-0.7, 0.0]])
+    eff = effective_action(a, low, high, speed, vmax, cfg.dt_s)
+    accel = denormalize_action(eff, low, high)[:, 0]
+    # At top speed or standing still: zero acceleration; 0.05 m/s under top speed: 0.5 m/s^2 (dt 0.1 s).
+    assert torch.allclose(accel, torch.tensor([0.0, 0.05 / cfg.dt_s, 0.0, 0.0, 0.0]), atol=1e-5)
+    assert torch.allclose(eff[:, 1], a[:, 1], atol=1e-6)  # the steering is left alone
+
+    def held(action, steps=20):  # the motion with the action held, as the held-action targets roll it out
+        phys = denormalize_action(action, low, high)
+        pos, hd, v, s = torch.zeros(5, 2), torch.zeros(5), speed.clone(), torch.zeros(5)
+        out = []
+        for _ in range(steps):
+            vc = cfg.vehicle
+            pos, hd, vv = vehicle_step(pos, hd, v, phys[:, 0], phys[:, 1], vc.wheelbase_m, vc.speed_max_mps, cfg.dt_s)
+            s, vr = path_step(s, v, phys[:, 0], cfg.robot.speed_max_mps, cfg.dt_s)
+            v = torch.where(is_vehicle, vv, vr)
+            moved = torch.where(is_vehicle[:, None], torch.cat((pos, hd[:, None]), -1), 0.0)  # robots: s only
+            out.append(torch.cat((moved, v[:, None], torch.where(is_vehicle, 0.0, s)[:, None]), -1))
+        return torch.stack(out)
+
+    assert torch.allclose(held(eff), held(a), atol=1e-5)
+    inside = torch.tensor([[0.2, 0.1], [-0.3, 0.0], [0.5, 0.0], [-0.2, 0.0], [0.4, 0.0]])
+    mid = torch.stack((0.5 * vmax[0], 0.5 * vmax[0], 0.5 * vmax[0], 0.5 * vmax[3], 0.5 * vmax[3]))
+    assert torch.allclose(effective_action(inside, low, high, mid, vmax, cfg.dt_s), inside, atol=1e-6)

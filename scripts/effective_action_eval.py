@@ -1,0 +1,68 @@
+"""Does DMPS's correction brake once it starts from the effective acceleration? An evaluation-only test.
+
+    .venv/bin/python scripts/effective_action_eval.py CHECKPOINT_DIR DENSITY EPISODES [--seed0 S]
+
+At top speed any positive acceleration command moves the agent exactly as zero acceleration does (the
+dynamics clamp the speed), and at standstill any braking command as zero; under the held-action model the
+same holds over the whole horizon. There the simulator's cost is flat in the command, and the learned
+critic's dC/da at a saturated command is noise: the gradient step cannot find the brake. This replaces the
+nominal acceleration by its effective value, ``clip(a, -v / dt, (v_max - v) / dt)``
+(``dmps_verify.train.effective_action``), before the correction (the motion is unchanged), and reports the
+validation figures as ``eval_by_class.py`` does, with and without it. A diagnostic for docs/RESULTS.md; the
+shipped policy is unchanged.
+"""
+
+import torch
+from diag_args import checkpoint_parser
+
+from dmps_verify.policies import load_policy
+from dmps_verify.simulate import run_episodes, scenarios_for
+from dmps_verify.train import effective_action
+from sim.spaces import slot_action_bounds
+
+parser = checkpoint_parser(__doc__)
+opt = parser.parse_args()
+pol = load_policy(opt.folder)
+cfg = pol.cfg
+
+
+class Effective:
+    """The policy with its nominal acceleration projected onto the effective range before the correction."""
+
+    def __init__(self, policy):
+        self.policy = policy
+        self.nominal = policy.nominal
+
+    def __call__(self, batch, state, obs):
+        low, high = slot_action_bounds(cfg, batch.is_vehicle, obs.dtype)
+        vmax = torch.where(batch.is_vehicle, cfg.vehicle.speed_max_mps, cfg.robot.speed_max_mps).to(obs.dtype)
+        v = state.speed_mps
+
+        def nominal(o, n_vehicles=None):
+            a = self.nominal(o, n_vehicles)
+            return torch.where(state.active[..., None], effective_action(a, low, high, v, vmax, cfg.dt_s), a)
+
+        self.policy.nominal = nominal
+        try:
+            return self.policy(batch, state, obs)
+        finally:
+            self.policy.nominal = self.nominal
+
+
+for label, controller in (("as shipped", pol), ("effective nominal", Effective(pol))):
+    res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), controller, cfg)
+    m, o = res.metrics, res.outcomes
+    rate = {k: m[f"{k}_collision_rate"]["value"] for k in ("vr", "vv", "rr")}
+    pct = lambda x, mask: 100 * int((x & mask).sum()) / max(int(mask.sum()), 1)  # noqa: E731
+    shares = [
+        f"{name} finish {pct(o.finished, mask):.1f}% collide {pct(o.collided, mask):.1f}% "
+        f"off road {pct(o.offroad, mask):.1f}%"
+        for name, mask in (("vehicles", o.is_vehicle & o.spawned), ("robots", ~o.is_vehicle & o.spawned))
+    ]
+    figures = (
+        f"collisions {m['collision_rate']['value']:.1f}% (vr {rate['vr']:.1f} vv {rate['vv']:.1f} rr {rate['rr']:.1f})"
+    )
+    print(
+        f"{opt.folder} {label}: {figures}, success {m['success_rate']['value']:.1f}%, "
+        f"delay {m['avg_delay_s']['value']:.2f} s; " + "; ".join(shares)
+    )
