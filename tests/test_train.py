@@ -115,10 +115,25 @@ def test_simulate_with_trained_policy_and_tampered_checkpoint(tmp_path):
     assert main([*args, "--controller", "policy", "--checkpoint", str(out), "--out", str(tmp_path / "x")]) == 2
 
 
+def held_targets_by(setting: str, values: tuple, rollouts: int, draw_seed: int) -> dict:
+    """``Trainer.held_targets`` of one rollout of a small dense DMPS run (after ``rollouts`` rollouts, into
+    traffic) for each value of one ``TrainArgs`` setting, with the same random draws for each."""
+    args = TrainArgs(variant="dmps", steps=10**6, num_envs=4, rollout_len=14, held_samples=96, seed=3)
+    tr = Trainer(args)
+    tr.reset_all()
+    for _ in range(rollouts):
+        roll = tr.rollout()
+    out = {}
+    for value in values:
+        tr.args = dataclasses.replace(args, **{setting: value})
+        tr.gen.manual_seed(draw_seed)
+        out[value] = tr.held_targets(roll)
+    return out
+
+
 def test_closing_cost_counts_only_what_the_agent_moves_towards():
     """sim.safety's closing weights, and the held-action targets built with them: on the same
     samples never above the plain separation targets."""
-    import dataclasses
 
     from sim.safety import closing_weights
 
@@ -130,16 +145,7 @@ def test_closing_cost_counts_only_what_the_agent_moves_towards():
     assert float(k[0, 1, 0]) == 0.0 and float(k[0, 1, 2]) == 0.0  # standing still
     assert float(k[0, 2, 0]) == pytest.approx(0.5)  # the follower closes in at half its v_ref
 
-    args = TrainArgs(variant="dmps", steps=10**6, num_envs=4, rollout_len=14, held_samples=96, seed=3)
-    tr = Trainer(args)
-    tr.reset_all()
-    for _ in range(4):  # into traffic
-        roll = tr.rollout()
-    targets = {}
-    for mode in ("all", "closing"):
-        tr.args = dataclasses.replace(args, held_cost=mode)
-        tr.gen.manual_seed(11)
-        targets[mode] = tr.held_targets(roll)
+    targets = held_targets_by("held_cost", ("all", "closing"), rollouts=4, draw_seed=11)
     obs, held, plain, valid = targets["all"]
     _, held_c, closing, valid_c = targets["closing"]
     assert torch.equal(held, held_c) and torch.equal(valid, valid_c)  # the same samples
@@ -418,17 +424,8 @@ def test_road_edge_term_charges_a_vehicle_that_steers_off_the_road_and_nothing_i
 
 
 def test_held_steering_executed_varies_only_the_acceleration_between_held_actions():
-    args = TrainArgs(variant="dmps", steps=10**6, num_envs=4, rollout_len=14, held_samples=96, seed=3)
-    tr = Trainer(args)
-    tr.reset_all()
-    for _ in range(3):  # into traffic
-        roll = tr.rollout()
-    held = {}
-    for mode in ("random", "executed"):
-        tr.args = dataclasses.replace(args, held_steering=mode)
-        tr.gen.manual_seed(5)
-        held[mode] = tr.held_targets(roll)[1]  # (S, K, 2)
-    rnd, exe = held["random"], held["executed"]
+    held = held_targets_by("held_steering", ("random", "executed"), rollouts=3, draw_seed=5)
+    rnd, exe = held["random"][1], held["executed"][1]  # held actions (S, K, 2)
     assert torch.equal(rnd[..., 0], exe[..., 0]) and torch.equal(rnd[:, 0], exe[:, 0])  # same draws, same executed
     assert (exe[..., 1] == exe[:, :1, 1]).all()  # one steering per state: the executed one
     assert (rnd[..., 1] != rnd[:, :1, 1]).any()
