@@ -176,6 +176,11 @@ class TrainArgs:
     speed (``effective_action``) before the safety layer, and recorded so. An agent at top speed
     commanding more sits where the true cost is flat in the command, and there the correction found
     no brake (docs/RESULTS.md, thirteenth session). False: the shipped models."""
+    effective_mean: bool = False
+    """DMPS variants: the actor's predicted-cost term judges ``effective_action`` of the policy mean,
+    the acceleration clipped at the speed read from the observation, with the unclipped mean's
+    gradient passed straight through. With ``effective_nominal`` the latent model only ever sees
+    clipped commands, so a mean beyond the clip is off its data. False: the shipped models."""
     held_coef: float = 1.0
     """Weight of the held-action critic loss (``controllers.dmps.held_action_loss``)."""
     fixed_push: float = 0.5
@@ -816,9 +821,16 @@ class Trainer:
         horizon = None
         if tag == "r" and args.robot_safety_horizon is not None:
             horizon = min(args.robot_safety_horizon, self.horizon)
+        mean = mean.clamp(-1, 1)
+        if args.effective_mean:
+            i = 0 if tag == "v" else self.nv
+            vmax = self.cfg.vehicle.speed_max_mps if tag == "v" else self.cfg.robot.speed_max_mps
+            speed = obs[:, PROPRIO_FEATURES.index("speed_frac")] * vmax
+            eff = effective_action(mean, self.low[i], self.high[i], speed, torch.full_like(speed, vmax), self.cfg.dt_s)
+            mean = eff + (mean - mean.detach())  # the clipped value, the mean's own gradient
         model = self.agents.dmps
         model.requires_grad_(False)
-        cost = model.trajectory_cost(obs, mean.clamp(-1, 1), horizon)
+        cost = model.trajectory_cost(obs, mean, horizon)
         model.requires_grad_(True)
         penalised = torch.relu(cost - args.safety_tolerance).mean()
         stats[f"{tag}/predicted_cost"] = float(cost.detach().mean())

@@ -468,3 +468,42 @@ def test_effective_action_moves_the_agent_exactly_as_the_command_it_replaces():
     inside = torch.tensor([[0.2, 0.1], [-0.3, 0.0], [0.5, 0.0], [-0.2, 0.0], [0.4, 0.0]])
     mid = torch.stack((0.5 * vmax[0], 0.5 * vmax[0], 0.5 * vmax[0], 0.5 * vmax[3], 0.5 * vmax[3]))
     assert torch.allclose(effective_action(inside, low, high, mid, vmax, cfg.dt_s), inside, atol=1e-6)
+
+
+def test_effective_mean_judges_the_clipped_mean_and_passes_its_gradient_through(monkeypatch):
+    from torch import nn
+
+    from controllers.dmps import DMPSModel
+    from sim.spaces import PROPRIO_FEATURES, normalize_action
+
+    seen = []
+    original = DMPSModel.trajectory_cost
+
+    def spy(self, obs, action, horizon=None):
+        seen.append(action.detach().clone())
+        return original(self, obs, action, horizon)
+
+    class Fixed(nn.Module):  # an actor whose mean is one parameter per observation
+        def __init__(self):
+            super().__init__()
+            self.p = nn.Parameter(torch.tensor([[1.0, 0.2], [1.0, 0.2], [-1.0, 0.0]]))
+
+        def mean(self, obs):
+            return self.p
+
+    monkeypatch.setattr(DMPSModel, "trajectory_cost", spy)
+    for effective in (False, True):
+        tr = Trainer(TrainArgs(variant="dmps", num_envs=2, rollout_len=12, dmps_horizon=4, effective_mean=effective))
+        obs = torch.zeros(3, tr.env.obs_dim)
+        obs[:, PROPRIO_FEATURES.index("speed_frac")] = torch.tensor([1.0, 0.5, 0.0])  # top speed, half, standing
+        actor = Fixed()
+        tr.actor_safety_term("v", actor, obs, {}).backward()
+        a = seen[-1]
+        if not effective:
+            assert torch.equal(a, actor.p.detach())
+            continue
+        zero = normalize_action(torch.zeros(2), tr.low[0], tr.high[0])[0]  # 0 m/s^2 in normalised units
+        # At top speed and at standstill the dynamics can do 0 m/s^2 at most / least; at half speed, anything.
+        assert torch.allclose(a[:, 0], torch.stack((zero, torch.tensor(1.0), zero)), atol=1e-5)
+        assert torch.allclose(a[:, 1], actor.p.detach()[:, 1])  # the steering is left alone
+        assert actor.p.grad is not None and actor.p.grad[0].abs().sum() > 0  # straight through the clip
