@@ -1,6 +1,7 @@
 """Does DMPS's correction brake once it starts from the effective acceleration? An evaluation-only test.
 
-    .venv/bin/python scripts/effective_action_eval.py CHECKPOINT_DIR DENSITY EPISODES [--seed0 S]
+    .venv/bin/python scripts/effective_action_eval.py CHECKPOINT_DIR DENSITY EPISODES [--seed0 S] [--effective-only]
+        [--name latest]
 
 At top speed any positive acceleration command moves the agent exactly as zero acceleration does (the
 dynamics clamp the speed), and at standstill any braking command as zero; under the held-action model the
@@ -21,8 +22,10 @@ from dmps_verify.train import effective_action
 from sim.spaces import slot_action_bounds
 
 parser = checkpoint_parser(__doc__)
+parser.add_argument("--effective-only", action="store_true", help="skip the run as shipped (half the time)")
+parser.add_argument("--name", default="final", help="checkpoint name in the folder (latest: a run on its way)")
 opt = parser.parse_args()
-pol = load_policy(opt.folder)
+pol = load_policy(opt.folder, opt.name)
 cfg = pol.cfg
 
 
@@ -49,7 +52,8 @@ class Effective:
             self.policy.nominal = self.nominal
 
 
-for label, controller in (("as shipped", pol), ("effective nominal", Effective(pol))):
+runs = (("as shipped", pol), ("effective nominal", Effective(pol)))
+for label, controller in runs[1:] if opt.effective_only else runs:
     res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), controller, cfg)
     m, o = res.metrics, res.outcomes
     rate = {k: m[f"{k}_collision_rate"]["value"] for k in ("vr", "vv", "rr")}
