@@ -1,7 +1,7 @@
 """Does DMPS's correction brake once it starts from the effective acceleration? An evaluation-only test.
 
     .venv/bin/python scripts/effective_action_eval.py CHECKPOINT_DIR DENSITY EPISODES [--seed0 S] [--effective-only]
-        [--name latest]
+        [--name latest] [--alpha A]
 
 At top speed any positive acceleration command moves the agent exactly as zero acceleration does (the
 dynamics clamp the speed), and at standstill any braking command as zero; under the held-action model the
@@ -12,6 +12,8 @@ nominal acceleration by its effective value, ``clip(a, -v / dt, (v_max - v) / dt
 validation figures as ``eval_by_class.py`` does, with and without it. A diagnostic for docs/RESULTS.md; the
 shipped policy is unchanged.
 """
+
+import dataclasses
 
 import torch
 from diag_args import checkpoint_parser
@@ -24,8 +26,11 @@ from sim.spaces import slot_action_bounds
 parser = checkpoint_parser(__doc__)
 parser.add_argument("--effective-only", action="store_true", help="skip the run as shipped (half the time)")
 parser.add_argument("--name", default="final", help="checkpoint name in the folder (latest: a run on its way)")
+parser.add_argument("--alpha", type=float, default=None, help="override the correction's step size")
 opt = parser.parse_args()
 pol = load_policy(opt.folder, opt.name)
+if opt.alpha is not None:
+    pol.agents.dmps.cfg = dataclasses.replace(pol.agents.dmps.cfg, alpha=opt.alpha)
 cfg = pol.cfg
 
 
@@ -67,6 +72,7 @@ for label, controller in runs[1:] if opt.effective_only else runs:
         f"collisions {m['collision_rate']['value']:.1f}% (vr {rate['vr']:.1f} vv {rate['vv']:.1f} rr {rate['rr']:.1f})"
     )
     print(
-        f"{opt.folder} {label}: {figures}, success {m['success_rate']['value']:.1f}%, "
+        f"{opt.folder} {label} (alpha {pol.agents.dmps.cfg.alpha:g}): {figures}, "
+        f"success {m['success_rate']['value']:.1f}%, "
         f"delay {m['avg_delay_s']['value']:.2f} s; " + "; ".join(shares)
     )
