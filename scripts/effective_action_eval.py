@@ -1,7 +1,8 @@
 """Does DMPS's correction brake once it starts from the effective acceleration? An evaluation-only test.
 
     .venv/bin/python scripts/effective_action_eval.py CHECKPOINT_DIR DENSITY EPISODES [--seed0 S] [--effective-only]
-        [--name latest] [--alpha A]
+        [--name latest] [--alpha A] [--accel-only]
+        [--robot-alpha A]
 
 At top speed any positive acceleration command moves the agent exactly as zero acceleration does (the
 dynamics clamp the speed), and at standstill any braking command as zero; under the held-action model the
@@ -27,7 +28,22 @@ parser = checkpoint_parser(__doc__)
 parser.add_argument("--effective-only", action="store_true", help="skip the run as shipped (half the time)")
 parser.add_argument("--name", default="final", help="checkpoint name in the folder (latest: a run on its way)")
 parser.add_argument("--alpha", type=float, default=None, help="override the correction's step size")
+parser.add_argument("--accel-only", action="store_true", help="the correction moves the acceleration only")
+parser.add_argument("--robot-alpha", type=float, default=None, help="the robots' step size (default: alpha)")
 opt = parser.parse_args()
+if opt.accel_only or opt.robot_alpha is not None:
+    import dmps_verify.policies as policies
+
+    def scaled(model, obs, a, mask, _correct=policies.correct):
+        """``correct`` with the mask scaled per component: it multiplies dC/da, so it scales the step."""
+        vehicle = mask[..., 1:] > 0  # the robots' second component is unused
+        alpha = model.cfg.alpha
+        robot = (opt.robot_alpha if opt.robot_alpha is not None else alpha) / alpha
+        steer = 0.0 if opt.accel_only else 1.0
+        scale = torch.where(vehicle, torch.tensor([1.0, steer]), torch.tensor([robot, 0.0])).to(mask.dtype)
+        return _correct(model, obs, a, mask * scale)
+
+    policies.correct = scaled
 pol = load_policy(opt.folder, opt.name)
 if opt.alpha is not None:
     pol.agents.dmps.cfg = dataclasses.replace(pol.agents.dmps.cfg, alpha=opt.alpha)
@@ -72,7 +88,9 @@ for label, controller in runs[1:] if opt.effective_only else runs:
         f"collisions {m['collision_rate']['value']:.1f}% (vr {rate['vr']:.1f} vv {rate['vv']:.1f} rr {rate['rr']:.1f})"
     )
     print(
-        f"{opt.folder} {label} (alpha {pol.agents.dmps.cfg.alpha:g}): {figures}, "
+        f"{opt.folder} {label} (alpha {pol.agents.dmps.cfg.alpha:g}{', accel only' if opt.accel_only else ''}"
+        f"{'' if opt.robot_alpha is None else f', robots {opt.robot_alpha:g}'}): "
+        f"{figures}, "
         f"success {m['success_rate']['value']:.1f}%, "
         f"delay {m['avg_delay_s']['value']:.2f} s; " + "; ".join(shares)
     )
