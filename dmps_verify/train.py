@@ -176,6 +176,14 @@ class TrainArgs:
     speed (``effective_action``) before the safety layer, and recorded so. An agent at top speed
     commanding more sits where the true cost is flat in the command, and there the correction found
     no brake (docs/RESULTS.md, thirteenth session). False: the shipped models."""
+    vehicle_steer_step: float = 1.0
+    """Scale of the correction's step on the vehicles' steering, relative to ``dmps_alpha`` (0: the
+    correction moves only their acceleration). The critic's targets say nothing of the road edge, and at
+    a larger step its steering gradient led most vehicles off the road (docs/RESULTS.md, fourteenth
+    session). 1: the paper's step on every component, the shipped models."""
+    robot_step: float = 1.0
+    """Scale of the correction's step on the robots' acceleration, relative to ``dmps_alpha`` (1: the
+    shipped models)."""
     effective_mean: bool = False
     """DMPS variants: the actor's predicted-cost term judges ``effective_action`` of the policy mean,
     the acceleration clipped at the speed read from the observation, with the unclipped mean's
@@ -216,6 +224,11 @@ class TrainArgs:
             )
         if self.dmps_horizon is not None and self.dmps_horizon < 1:
             raise ValueError(f"TrainArgs.dmps_horizon must be >= 1 or None, got {self.dmps_horizon}")
+        if not (self.vehicle_steer_step >= 0 and self.robot_step >= 0):
+            raise ValueError(
+                f"TrainArgs: vehicle_steer_step and robot_step must be >= 0, got {self.vehicle_steer_step}, "
+                f"{self.robot_step}"
+            )
         if not self.safety_tolerance >= 0:
             raise ValueError(f"TrainArgs.safety_tolerance must be >= 0, got {self.safety_tolerance}")
         if self.robot_safety_horizon is not None and self.robot_safety_horizon < 1:
@@ -488,7 +501,15 @@ class Trainer:
         self.opt = torch.optim.Adam(policy_params, lr=args.lr, eps=1e-5)
         self.dmps_opt = torch.optim.Adam(self.agents.dmps.parameters(), lr=args.dmps_lr)
         self.low, self.high = self.env.stepper.low, self.env.stepper.high
-        self.mask = (self.high > self.low).float()  # (N, 2) used components
+        used = (self.high > self.low).float()  # (N, 2) used components
+        # The step per component (TrainArgs.vehicle_steer_step, robot_step): controllers.dmps.correct
+        # multiplies dC/da by its mask, so a scaled mask scales the step.
+        scale = torch.where(
+            self.env.is_vehicle[:, None],
+            torch.tensor([1.0, args.vehicle_steer_step]),
+            torch.tensor([args.robot_step, 0.0]),
+        )
+        self.mask = used * scale
         self.speed_max = torch.where(self.env.is_vehicle, self.cfg.vehicle.speed_max_mps, self.cfg.robot.speed_max_mps)
         self.iteration = 0
         self.agent_steps = 0

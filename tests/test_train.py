@@ -507,3 +507,29 @@ def test_effective_mean_judges_the_clipped_mean_and_passes_its_gradient_through(
         assert torch.allclose(a[:, 0], torch.stack((zero, torch.tensor(1.0), zero)), atol=1e-5)
         assert torch.allclose(a[:, 1], actor.p.detach()[:, 1])  # the steering is left alone
         assert actor.p.grad is not None and actor.p.grad[0].abs().sum() > 0  # straight through the clip
+
+
+def test_step_per_component_scales_the_correction_and_leaves_masked_steering_alone():
+    from controllers.dmps import correct
+
+    with pytest.raises(ValueError, match="robot_step"):
+        TrainArgs(variant="dmps", robot_step=-1.0)
+    args = dict(variant="dmps", num_envs=2, rollout_len=12, dmps_horizon=4)
+    plain = Trainer(TrainArgs(**args))
+    tr = Trainer(TrainArgs(**args, vehicle_steer_step=0.0, robot_step=2.0))
+    nv = tr.nv
+    assert torch.equal(tr.mask[:nv], torch.tensor([[1.0, 0.0]]).expand(nv, 2))
+    assert torch.equal(tr.mask[nv:], torch.tensor([[2.0, 0.0]]).expand(tr.mask.shape[0] - nv, 2))
+    tr.agents.dmps.load_state_dict(plain.agents.dmps.state_dict())
+    plain.reset_all()
+    obs = plain.obs
+    a = torch.zeros(obs.shape[0], obs.shape[1], 2)
+    base = correct(plain.agents.dmps, obs, a, plain.mask)
+    scaled = correct(tr.agents.dmps, obs, a, tr.mask)
+    step0, step1 = base.corrected - a, scaled.corrected - a
+    assert torch.equal(step1[:, :nv, 1], torch.zeros_like(step1[:, :nv, 1]))  # vehicles: steering untouched
+    assert torch.allclose(step1[:, :nv, 0], step0[:, :nv, 0], atol=1e-6)  # vehicles: the same braking step
+    # Robots: twice the step wherever neither is clipped at the bounds.
+    free = (base.corrected[:, nv:, 0].abs() < 0.45) & (step0[:, nv:, 0].abs() > 1e-6)
+    assert free.any()
+    assert torch.allclose(step1[:, nv:, 0][free], 2 * step0[:, nv:, 0][free], atol=1e-5)
