@@ -183,7 +183,8 @@ class TrainArgs:
     session). 1: the paper's step on every component, the shipped models."""
     robot_step: float = 1.0
     """Scale of the correction's step on the robots' acceleration, relative to ``dmps_alpha`` (1: the
-    shipped models)."""
+    shipped models). Trained at ``dmps_alpha=3`` with the steering step 0 and the robots' at 1 or 1/3,
+    no vehicle learnt to move (docs/RESULTS.md, fourteenth session)."""
     effective_mean: bool = False
     """DMPS variants: the actor's predicted-cost term judges ``effective_action`` of the policy mean,
     the acceleration clipped at the speed read from the observation, with the unclipped mean's
