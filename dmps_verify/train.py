@@ -379,6 +379,17 @@ def effective_action(
     return normalize_action(torch.stack((acc, phys[..., 1]), -1), low, high)
 
 
+def step_mask(used: torch.Tensor, is_vehicle: torch.Tensor, steer_step: float, robot_step: float) -> torch.Tensor:
+    """The mask ``controllers.dmps.correct`` takes, (..., 2), scaled per component: ``correct`` multiplies
+    dC/da by it, so the vehicles' steering steps ``steer_step`` times alpha and the robots' acceleration
+    ``robot_step`` times (``TrainArgs.vehicle_steer_step``, ``robot_step``). used (..., 2): 1 for the
+    components the agent uses; is_vehicle (...)."""
+    scale = torch.where(is_vehicle[..., None], torch.tensor([1.0, steer_step]), torch.tensor([robot_step, 0.0])).to(
+        used.dtype
+    )
+    return used * scale
+
+
 def road_edge_cost(
     pos: torch.Tensor, heading: torch.Tensor, half: torch.Tensor, weight: float, margin_m: float
 ) -> torch.Tensor:
@@ -503,14 +514,7 @@ class Trainer:
         self.dmps_opt = torch.optim.Adam(self.agents.dmps.parameters(), lr=args.dmps_lr)
         self.low, self.high = self.env.stepper.low, self.env.stepper.high
         used = (self.high > self.low).float()  # (N, 2) used components
-        # The step per component (TrainArgs.vehicle_steer_step, robot_step): controllers.dmps.correct
-        # multiplies dC/da by its mask, so a scaled mask scales the step.
-        scale = torch.where(
-            self.env.is_vehicle[:, None],
-            torch.tensor([1.0, args.vehicle_steer_step]),
-            torch.tensor([args.robot_step, 0.0]),
-        )
-        self.mask = used * scale
+        self.mask = step_mask(used, self.env.is_vehicle, args.vehicle_steer_step, args.robot_step)
         self.speed_max = torch.where(self.env.is_vehicle, self.cfg.vehicle.speed_max_mps, self.cfg.robot.speed_max_mps)
         self.iteration = 0
         self.agent_steps = 0
@@ -845,10 +849,10 @@ class Trainer:
             horizon = min(args.robot_safety_horizon, self.horizon)
         mean = mean.clamp(-1, 1)
         if args.effective_mean:
-            i = 0 if tag == "v" else self.nv
-            vmax = self.cfg.vehicle.speed_max_mps if tag == "v" else self.cfg.robot.speed_max_mps
+            i = 0 if tag == "v" else self.nv  # a slot of the class
+            vmax = self.speed_max[i]
             speed = obs[:, PROPRIO_FEATURES.index("speed_frac")] * vmax
-            eff = effective_action(mean, self.low[i], self.high[i], speed, torch.full_like(speed, vmax), self.cfg.dt_s)
+            eff = effective_action(mean, self.low[i], self.high[i], speed, vmax, self.cfg.dt_s)
             mean = eff + (mean - mean.detach())  # the clipped value, the mean's own gradient
         model = self.agents.dmps
         model.requires_grad_(False)

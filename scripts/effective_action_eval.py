@@ -21,7 +21,7 @@ from diag_args import checkpoint_parser
 
 from dmps_verify.policies import load_policy
 from dmps_verify.simulate import run_episodes, scenarios_for
-from dmps_verify.train import effective_action
+from dmps_verify.train import effective_action, step_mask
 from sim.spaces import slot_action_bounds
 
 parser = checkpoint_parser(__doc__)
@@ -35,13 +35,12 @@ if opt.accel_only or opt.robot_alpha is not None:
     import dmps_verify.policies as policies
 
     def scaled(model, obs, a, mask, _correct=policies.correct):
-        """``correct`` with the mask scaled per component: it multiplies dC/da, so it scales the step."""
-        vehicle = mask[..., 1:] > 0  # the robots' second component is unused
+        """``correct`` with the step per component, as training's ``TrainArgs.vehicle_steer_step`` and
+        ``robot_step`` set it (``dmps_verify.train.step_mask``)."""
         alpha = model.cfg.alpha
         robot = (opt.robot_alpha if opt.robot_alpha is not None else alpha) / alpha
-        steer = 0.0 if opt.accel_only else 1.0
-        scale = torch.where(vehicle, torch.tensor([1.0, steer]), torch.tensor([robot, 0.0])).to(mask.dtype)
-        return _correct(model, obs, a, mask * scale)
+        vehicle = mask[..., 1] > 0  # the robots' second component is unused
+        return _correct(model, obs, a, step_mask(mask, vehicle, 0.0 if opt.accel_only else 1.0, robot))
 
     policies.correct = scaled
 pol = load_policy(opt.folder, opt.name)
@@ -90,7 +89,6 @@ for label, controller in runs[1:] if opt.effective_only else runs:
     print(
         f"{opt.folder} {label} (alpha {pol.agents.dmps.cfg.alpha:g}{', accel only' if opt.accel_only else ''}"
         f"{'' if opt.robot_alpha is None else f', robots {opt.robot_alpha:g}'}): "
-        f"{figures}, "
-        f"success {m['success_rate']['value']:.1f}%, "
+        f"{figures}, success {m['success_rate']['value']:.1f}%, "
         f"delay {m['avg_delay_s']['value']:.2f} s; " + "; ".join(shares)
     )
