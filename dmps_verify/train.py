@@ -89,6 +89,13 @@ class TrainArgs:
     """Weight of the penalty on Gaussian means outside [-1, 1], ``relu(|mu| - 1)^2``. Samples are
     clipped to the bounds, so a mean far outside them stops exploring (every sample executes the
     same bound); the penalty keeps the means near the box."""
+    effective_bound_coef: float = 0.0
+    """Weight of the penalty on acceleration means beyond what the dynamics can do at the agent's speed,
+    ``relu(lo - mu)^2 + relu(mu - hi)^2`` with ``[lo, hi]`` the normalised ``[-v / dt, (v_max - v) / dt]``
+    (``effective_accel_bounds``). The same reason as ``bound_coef``, one step finer: at standstill every
+    braking command executes as zero, at top speed every positive one, so a mean there explores only on
+    one side of the edge. A vehicle policy whose mean sat below the edge at standstill sampled a start in
+    under 1% of its steps and stayed stopped (docs/RESULTS.md, fifteenth session). 0: the shipped models."""
     discrete_init: str = "gaussian"
     """AM-MAPPO's initial action distribution: ``gaussian`` (the continuous actors' initial Gaussians,
     coasting at 0 m/s^2 with ``log_std_init`` / ``steer_log_std_init`` / ``robot_log_std_init``,
@@ -230,6 +237,8 @@ class TrainArgs:
                 f"TrainArgs: vehicle_steer_step and robot_step must be >= 0, got {self.vehicle_steer_step}, "
                 f"{self.robot_step}"
             )
+        if not self.effective_bound_coef >= 0:
+            raise ValueError(f"TrainArgs.effective_bound_coef must be >= 0, got {self.effective_bound_coef}")
         if not self.safety_tolerance >= 0:
             raise ValueError(f"TrainArgs.safety_tolerance must be >= 0, got {self.safety_tolerance}")
         if self.robot_safety_horizon is not None and self.robot_safety_horizon < 1:
@@ -377,6 +386,18 @@ def effective_action(
     phys = denormalize_action(a, low, high)
     acc = torch.minimum(torch.maximum(phys[..., 0], -speed / dt), (speed_max - speed) / dt)
     return normalize_action(torch.stack((acc, phys[..., 1]), -1), low, high)
+
+
+def effective_accel_bounds(
+    speed: torch.Tensor, speed_max: torch.Tensor, accel_min: torch.Tensor, accel_max: torch.Tensor, dt: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normalised bounds ``(lo, hi)`` of the acceleration commands that move the agent differently at
+    ``speed``: ``[max(-v / dt, a_min), min((v_max - v) / dt, a_max)]`` mapped as ``normalize_action`` maps
+    ``[a_min, a_max]`` onto [-1, 1]."""
+    lo = torch.maximum(-speed / dt, accel_min)
+    hi = torch.minimum((speed_max - speed) / dt, accel_max)
+    span = accel_max - accel_min
+    return 2.0 * (lo - accel_min) / span - 1.0, 2.0 * (hi - accel_min) / span - 1.0
 
 
 def step_mask(used: torch.Tensor, is_vehicle: torch.Tensor, steer_step: float, robot_step: float) -> torch.Tensor:
@@ -807,6 +828,10 @@ class Trainer:
                         outside = torch.relu(dist.loc.abs() - 1.0).square().sum(-1).mean()
                         loss = loss + args.bound_coef * outside
                         stats[f"{tag}/mean_outside"] = float(outside.detach())
+                        if args.effective_bound_coef > 0:
+                            beyond = self.beyond_effective(tag, o, dist.loc[:, 0])
+                            loss = loss + args.effective_bound_coef * beyond
+                            stats[f"{tag}/mean_beyond_effective"] = float(beyond.detach())
                     ratio = (lp - g["logp"][idx]).exp()
                     ad = g["adv"][idx]
                     pg = -torch.minimum(ratio * ad, ratio.clamp(1 - args.clip, 1 + args.clip) * ad).mean()
@@ -835,6 +860,15 @@ class Trainer:
         if self.spec.uses_dmps_model:
             stats.update(self.update_dmps(r))
         return stats
+
+    def beyond_effective(self, tag: str, obs: torch.Tensor, mean_accel: torch.Tensor) -> torch.Tensor:
+        """``mean (relu(lo - mu)^2 + relu(mu - hi)^2)`` of the class's normalised acceleration means
+        against ``effective_accel_bounds`` at the speed the observations give (``effective_bound_coef``)."""
+        i = 0 if tag == "v" else self.nv  # a slot of the class
+        vmax = self.speed_max[i]
+        speed = obs[:, PROPRIO_FEATURES.index("speed_frac")] * vmax
+        lo, hi = effective_accel_bounds(speed, vmax, self.low[i, 0], self.high[i, 0], self.cfg.dt_s)
+        return (torch.relu(lo - mean_accel).square() + torch.relu(mean_accel - hi).square()).mean()
 
     def actor_safety_term(self, tag: str, actor: nn.Module, obs: torch.Tensor, stats: dict) -> torch.Tensor:
         """The class's weighted ``mean relu(C(o, mu(o)) - safety_tolerance)`` on up to ``safety_samples``

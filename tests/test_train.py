@@ -533,3 +533,30 @@ def test_step_per_component_scales_the_correction_and_leaves_masked_steering_alo
     free = (base.corrected[:, nv:, 0].abs() < 0.45) & (step0[:, nv:, 0].abs() > 1e-6)
     assert free.any()
     assert torch.allclose(step1[:, nv:, 0][free], 2 * step0[:, nv:, 0][free], atol=1e-5)
+
+
+def test_effective_bound_penalises_only_means_beyond_what_the_dynamics_can_do():
+    from sim.spaces import PROPRIO_FEATURES, normalize_action
+
+    with pytest.raises(ValueError, match="effective_bound_coef"):
+        TrainArgs(variant="vanilla", effective_bound_coef=-0.1)
+    tr = Trainer(TrainArgs(variant="vanilla", num_envs=2, rollout_len=8, effective_bound_coef=1.0))
+    zero_v = float(normalize_action(torch.zeros(2), tr.low[0], tr.high[0])[0])  # 0 m/s^2, normalised
+    obs = torch.zeros(4, tr.env.obs_dim)
+    obs[:, PROPRIO_FEATURES.index("speed_frac")] = torch.tensor([0.0, 0.0, 1.0, 0.5])
+    # standing and braking (beyond), standing and starting (inside), at top speed and speeding up (beyond),
+    # at half speed with a full brake (7 m/s is above what -8 m/s^2 removes in 0.1 s: inside)
+    mean = torch.tensor([zero_v - 0.4, zero_v + 0.2, zero_v + 0.3, -1.0], requires_grad=True)
+    beyond = tr.beyond_effective("v", obs, mean)
+    assert beyond.item() == pytest.approx((0.4**2 + 0.3**2) / 4, rel=1e-5)
+    beyond.backward()
+    assert mean.grad[0] < 0 and mean.grad[2] > 0  # pulled back to the edge from both sides
+    assert mean.grad[1] == 0 and mean.grad[3] == 0
+    # Robots: the same at their own bounds (-1..1 m/s^2, so 0 m/s^2 is the middle of the range).
+    rslot = tr.nv
+    assert float(normalize_action(torch.zeros(2), tr.low[rslot], tr.high[rslot])[0]) == pytest.approx(0.0)
+    assert tr.beyond_effective("r", obs[:2], torch.tensor([-0.5, 0.5])).item() == pytest.approx(0.25 / 2)
+    # The option reaches the loss: one update runs and logs the term for both classes.
+    tr.reset_all()
+    stats = tr.update(tr.rollout())
+    assert "v/mean_beyond_effective" in stats and "r/mean_beyond_effective" in stats
