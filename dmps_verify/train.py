@@ -96,6 +96,11 @@ class TrainArgs:
     braking command executes as zero, at top speed every positive one, so a mean there explores only on
     one side of the edge. A vehicle policy whose mean sat below the edge at standstill sampled a start in
     under 1% of its steps and stayed stopped (docs/RESULTS.md, fifteenth session). 0: the shipped models."""
+    robot_effective_bound_coef: float | None = None
+    """The robots' ``effective_bound_coef`` (None: the same). With the term on both classes the shipped
+    settings' robots stopped yielding at the corridor crossings (robot-robot collisions 1.8 -> 8.0%, seed
+    0, docs/RESULTS.md, fifteenth session): a braking mean at standstill keeps a waiting robot still even
+    when the mean moves a little, one at the edge does not."""
     discrete_init: str = "gaussian"
     """AM-MAPPO's initial action distribution: ``gaussian`` (the continuous actors' initial Gaussians,
     coasting at 0 m/s^2 with ``log_std_init`` / ``steer_log_std_init`` / ``robot_log_std_init``,
@@ -237,8 +242,11 @@ class TrainArgs:
                 f"TrainArgs: vehicle_steer_step and robot_step must be >= 0, got {self.vehicle_steer_step}, "
                 f"{self.robot_step}"
             )
-        if not self.effective_bound_coef >= 0:
-            raise ValueError(f"TrainArgs.effective_bound_coef must be >= 0, got {self.effective_bound_coef}")
+        if not self.effective_bound_coef >= 0 or not (self.robot_effective_bound_coef or 0.0) >= 0:
+            raise ValueError(
+                "TrainArgs: effective_bound_coef and robot_effective_bound_coef must be >= 0, got "
+                f"{self.effective_bound_coef}, {self.robot_effective_bound_coef}"
+            )
         if not self.safety_tolerance >= 0:
             raise ValueError(f"TrainArgs.safety_tolerance must be >= 0, got {self.safety_tolerance}")
         if self.robot_safety_horizon is not None and self.robot_safety_horizon < 1:
@@ -828,9 +836,12 @@ class Trainer:
                         outside = torch.relu(dist.loc.abs() - 1.0).square().sum(-1).mean()
                         loss = loss + args.bound_coef * outside
                         stats[f"{tag}/mean_outside"] = float(outside.detach())
-                        if args.effective_bound_coef > 0:
+                        coef = args.effective_bound_coef
+                        if tag == "r" and args.robot_effective_bound_coef is not None:
+                            coef = args.robot_effective_bound_coef
+                        if coef > 0:
                             beyond = self.beyond_effective(tag, o, dist.loc[:, 0])
-                            loss = loss + args.effective_bound_coef * beyond
+                            loss = loss + coef * beyond
                             stats[f"{tag}/mean_beyond_effective"] = float(beyond.detach())
                     ratio = (lp - g["logp"][idx]).exp()
                     ad = g["adv"][idx]

@@ -560,3 +560,13 @@ def test_effective_bound_penalises_only_means_beyond_what_the_dynamics_can_do():
     tr.reset_all()
     stats = tr.update(tr.rollout())
     assert "v/mean_beyond_effective" in stats and "r/mean_beyond_effective" in stats
+    with pytest.raises(ValueError, match="robot_effective_bound_coef"):
+        TrainArgs(variant="vanilla", robot_effective_bound_coef=-1.0)
+    tr = Trainer(
+        TrainArgs(
+            variant="vanilla", num_envs=2, rollout_len=8, effective_bound_coef=1.0, robot_effective_bound_coef=0.0
+        )
+    )
+    tr.reset_all()
+    stats = tr.update(tr.rollout())
+    assert "v/mean_beyond_effective" in stats and "r/mean_beyond_effective" not in stats  # vehicles only
