@@ -69,6 +69,10 @@ class TrainArgs:
     epochs: int = 5
     minibatches: int = 4
     gamma: float = 0.99
+    robot_gamma: float | None = None
+    """The robots' discount (None: ``gamma``). A robot's route takes 160-220 steps against a vehicle's 86,
+    so at 0.99 a robot at its start sees its goal at a fifth of its worth; the shipped robots averaged 0.81
+    m/s of their 1.39 and a quarter of them timed out (docs/RESULTS.md, fifteenth session)."""
     gae_lambda: float = 0.95
     clip: float = 0.2
     ent_coef: float = 0.003
@@ -241,6 +245,10 @@ class TrainArgs:
             raise ValueError(
                 f"TrainArgs: vehicle_steer_step and robot_step must be >= 0, got {self.vehicle_steer_step}, "
                 f"{self.robot_step}"
+            )
+        if not 0 < self.gamma <= 1 or not 0 < (self.robot_gamma or self.gamma) <= 1:
+            raise ValueError(
+                f"TrainArgs: gamma and robot_gamma must be in (0, 1], got {self.gamma}, {self.robot_gamma}"
             )
         if not self.effective_bound_coef >= 0 or not (self.robot_effective_bound_coef or 0.0) >= 0:
             raise ValueError(
@@ -544,6 +552,8 @@ class Trainer:
         self.low, self.high = self.env.stepper.low, self.env.stepper.high
         used = (self.high > self.low).float()  # (N, 2) used components
         self.mask = step_mask(used, self.env.is_vehicle, args.vehicle_steer_step, args.robot_step)
+        robot_gamma = args.gamma if args.robot_gamma is None else args.robot_gamma
+        self.gamma = torch.where(self.env.is_vehicle, args.gamma, robot_gamma)  # (N,) per slot's class
         self.speed_max = torch.where(self.env.is_vehicle, self.cfg.vehicle.speed_max_mps, self.cfg.robot.speed_max_mps)
         self.iteration = 0
         self.agent_steps = 0
@@ -775,10 +785,11 @@ class Trainer:
         t_len = rewards.shape[0]
         adv = torch.zeros_like(rewards)
         gae = torch.zeros_like(last)
+        gamma = self.gamma
         for t in reversed(range(t_len)):
             nxt = last if t == t_len - 1 else denorm[t + 1]
-            delta = rewards[t] + self.args.gamma * nxt * cont[t] - denorm[t]
-            gae = delta + self.args.gamma * self.args.gae_lambda * cont[t] * gae
+            delta = rewards[t] + gamma * nxt * cont[t] - denorm[t]
+            gae = delta + gamma * self.args.gae_lambda * cont[t] * gae
             gae = torch.where(acted[t], gae, 0.0)
             adv[t] = gae
         returns = adv + denorm

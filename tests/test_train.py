@@ -570,3 +570,18 @@ def test_effective_bound_penalises_only_means_beyond_what_the_dynamics_can_do():
     tr.reset_all()
     stats = tr.update(tr.rollout())
     assert "v/mean_beyond_effective" in stats and "r/mean_beyond_effective" not in stats  # vehicles only
+
+
+def test_robot_gamma_discounts_the_robots_only():
+    with pytest.raises(ValueError, match="robot_gamma"):
+        TrainArgs(variant="vanilla", robot_gamma=1.5)
+    tr = Trainer(TrainArgs(variant="vanilla", num_envs=2, rollout_len=16))
+    tr.reset_all()
+    r = tr.rollout()
+    adv0, ret0, acted = tr.gae(r)
+    tr.gamma = torch.where(tr.env.is_vehicle, tr.args.gamma, 0.5)  # what robot_gamma=0.5 sets
+    adv1, ret1, _ = tr.gae(r)
+    nv = tr.nv
+    assert torch.equal(adv0[..., :nv], adv1[..., :nv])
+    assert not torch.allclose(adv0[..., nv:][acted[..., nv:]], adv1[..., nv:][acted[..., nv:]])
+    assert torch.equal(Trainer(TrainArgs(variant="vanilla", num_envs=2, robot_gamma=0.5)).gamma, tr.gamma)
