@@ -71,8 +71,8 @@ class TrainArgs:
     gamma: float = 0.99
     robot_gamma: float | None = None
     """The robots' discount (None: ``gamma``). A robot's route takes 160-220 steps against a vehicle's 86,
-    so at 0.99 a robot at its start sees its goal at a fifth of its worth; the shipped robots averaged 0.81
-    m/s of their 1.39 and a quarter of them timed out (docs/RESULTS.md, fifteenth session)."""
+    so at 0.99 a robot at its start sees its goal at a fifth of its worth; the shipped robots averaged 0.77-0.89
+    m/s of their 1.39 and 15-30% of them timed out (docs/RESULTS.md, fifteenth session)."""
     gae_lambda: float = 0.95
     clip: float = 0.2
     ent_coef: float = 0.003
