@@ -246,11 +246,15 @@ class TrainArgs:
                 f"TrainArgs: vehicle_steer_step and robot_step must be >= 0, got {self.vehicle_steer_step}, "
                 f"{self.robot_step}"
             )
-        if not 0 < self.gamma <= 1 or not 0 < (self.robot_gamma or self.gamma) <= 1:
+        robot_gamma = self.gamma if self.robot_gamma is None else self.robot_gamma
+        if not (0 < self.gamma <= 1 and 0 < robot_gamma <= 1):
             raise ValueError(
                 f"TrainArgs: gamma and robot_gamma must be in (0, 1], got {self.gamma}, {self.robot_gamma}"
             )
-        if not self.effective_bound_coef >= 0 or not (self.robot_effective_bound_coef or 0.0) >= 0:
+        robot_bound = (
+            self.effective_bound_coef if self.robot_effective_bound_coef is None else self.robot_effective_bound_coef
+        )
+        if not (self.effective_bound_coef >= 0 and robot_bound >= 0):
             raise ValueError(
                 "TrainArgs: effective_bound_coef and robot_effective_bound_coef must be >= 0, got "
                 f"{self.effective_bound_coef}, {self.robot_effective_bound_coef}"

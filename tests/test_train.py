@@ -573,8 +573,9 @@ def test_effective_bound_penalises_only_means_beyond_what_the_dynamics_can_do():
 
 
 def test_robot_gamma_discounts_the_robots_only():
-    with pytest.raises(ValueError, match="robot_gamma"):
-        TrainArgs(variant="vanilla", robot_gamma=1.5)
+    for bad in (1.5, 0.0):
+        with pytest.raises(ValueError, match="robot_gamma"):
+            TrainArgs(variant="vanilla", robot_gamma=bad)
     tr = Trainer(TrainArgs(variant="vanilla", num_envs=2, rollout_len=16))
     tr.reset_all()
     r = tr.rollout()
