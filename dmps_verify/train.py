@@ -216,6 +216,11 @@ class TrainArgs:
     compile: bool = False
     """Compile the simulator's heavy kernels."""
 
+    def robot_value(self, name: str):
+        """The robots' setting ``robot_<name>``, or ``name``'s where that is None."""
+        own = getattr(self, f"robot_{name}")
+        return getattr(self, name) if own is None else own
+
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"TrainArgs.variant: unknown {self.variant!r} (known: {', '.join(VARIANTS)})")
@@ -246,15 +251,11 @@ class TrainArgs:
                 f"TrainArgs: vehicle_steer_step and robot_step must be >= 0, got {self.vehicle_steer_step}, "
                 f"{self.robot_step}"
             )
-        robot_gamma = self.gamma if self.robot_gamma is None else self.robot_gamma
-        if not (0 < self.gamma <= 1 and 0 < robot_gamma <= 1):
+        if not (0 < self.gamma <= 1 and 0 < self.robot_value("gamma") <= 1):
             raise ValueError(
                 f"TrainArgs: gamma and robot_gamma must be in (0, 1], got {self.gamma}, {self.robot_gamma}"
             )
-        robot_bound = (
-            self.effective_bound_coef if self.robot_effective_bound_coef is None else self.robot_effective_bound_coef
-        )
-        if not (self.effective_bound_coef >= 0 and robot_bound >= 0):
+        if not (self.effective_bound_coef >= 0 and self.robot_value("effective_bound_coef") >= 0):
             raise ValueError(
                 "TrainArgs: effective_bound_coef and robot_effective_bound_coef must be >= 0, got "
                 f"{self.effective_bound_coef}, {self.robot_effective_bound_coef}"
@@ -404,8 +405,14 @@ def effective_action(
     as the clipped one does, for one step and for a command held over the horizon. Beyond them the
     simulator's cost is flat in the command, and a critic's dC/da there is noise."""
     phys = denormalize_action(a, low, high)
-    acc = torch.minimum(torch.maximum(phys[..., 0], -speed / dt), (speed_max - speed) / dt)
+    slowest, fastest = _reachable_accel(speed, speed_max, dt)
+    acc = torch.minimum(torch.maximum(phys[..., 0], slowest), fastest)
     return normalize_action(torch.stack((acc, phys[..., 1]), -1), low, high)
+
+
+def _reachable_accel(speed: torch.Tensor, speed_max: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(-v / dt, (v_max - v) / dt)``, m/s^2: beyond these the dynamics' speed clamp makes commands alike."""
+    return -speed / dt, (speed_max - speed) / dt
 
 
 def effective_accel_bounds(
@@ -414,8 +421,9 @@ def effective_accel_bounds(
     """Normalised bounds ``(lo, hi)`` of the acceleration commands that move the agent differently at
     ``speed``: ``[max(-v / dt, a_min), min((v_max - v) / dt, a_max)]`` mapped as ``normalize_action`` maps
     ``[a_min, a_max]`` onto [-1, 1]."""
-    lo = torch.maximum(-speed / dt, accel_min)
-    hi = torch.minimum((speed_max - speed) / dt, accel_max)
+    slowest, fastest = _reachable_accel(speed, speed_max, dt)
+    lo = torch.maximum(slowest, accel_min)
+    hi = torch.minimum(fastest, accel_max)
     span = accel_max - accel_min
     return 2.0 * (lo - accel_min) / span - 1.0, 2.0 * (hi - accel_min) / span - 1.0
 
@@ -556,8 +564,7 @@ class Trainer:
         self.low, self.high = self.env.stepper.low, self.env.stepper.high
         used = (self.high > self.low).float()  # (N, 2) used components
         self.mask = step_mask(used, self.env.is_vehicle, args.vehicle_steer_step, args.robot_step)
-        robot_gamma = args.gamma if args.robot_gamma is None else args.robot_gamma
-        self.gamma = torch.where(self.env.is_vehicle, args.gamma, robot_gamma)  # (N,) per slot's class
+        self.gamma = torch.where(self.env.is_vehicle, args.gamma, args.robot_value("gamma"))  # (N,) per class
         self.speed_max = torch.where(self.env.is_vehicle, self.cfg.vehicle.speed_max_mps, self.cfg.robot.speed_max_mps)
         self.iteration = 0
         self.agent_steps = 0
@@ -851,9 +858,7 @@ class Trainer:
                         outside = torch.relu(dist.loc.abs() - 1.0).square().sum(-1).mean()
                         loss = loss + args.bound_coef * outside
                         stats[f"{tag}/mean_outside"] = float(outside.detach())
-                        coef = args.effective_bound_coef
-                        if tag == "r" and args.robot_effective_bound_coef is not None:
-                            coef = args.robot_effective_bound_coef
+                        coef = args.effective_bound_coef if tag == "v" else args.robot_value("effective_bound_coef")
                         if coef > 0:
                             beyond = self.beyond_effective(tag, o, dist.loc[:, 0])
                             loss = loss + coef * beyond
@@ -887,12 +892,16 @@ class Trainer:
             stats.update(self.update_dmps(r))
         return stats
 
+    def _class_speed(self, tag: str, obs: torch.Tensor) -> tuple[int, torch.Tensor, torch.Tensor]:
+        """A slot of the class, its top speed, and the speed each observation gives, m/s."""
+        i = 0 if tag == "v" else self.nv
+        vmax = self.speed_max[i]
+        return i, vmax, obs[:, PROPRIO_FEATURES.index("speed_frac")] * vmax
+
     def beyond_effective(self, tag: str, obs: torch.Tensor, mean_accel: torch.Tensor) -> torch.Tensor:
         """``mean (relu(lo - mu)^2 + relu(mu - hi)^2)`` of the class's normalised acceleration means
         against ``effective_accel_bounds`` at the speed the observations give (``effective_bound_coef``)."""
-        i = 0 if tag == "v" else self.nv  # a slot of the class
-        vmax = self.speed_max[i]
-        speed = obs[:, PROPRIO_FEATURES.index("speed_frac")] * vmax
+        i, vmax, speed = self._class_speed(tag, obs)
         lo, hi = effective_accel_bounds(speed, vmax, self.low[i, 0], self.high[i, 0], self.cfg.dt_s)
         return (torch.relu(lo - mean_accel).square() + torch.relu(mean_accel - hi).square()).mean()
 
@@ -909,9 +918,7 @@ class Trainer:
             horizon = min(args.robot_safety_horizon, self.horizon)
         mean = mean.clamp(-1, 1)
         if args.effective_mean:
-            i = 0 if tag == "v" else self.nv  # a slot of the class
-            vmax = self.speed_max[i]
-            speed = obs[:, PROPRIO_FEATURES.index("speed_frac")] * vmax
+            i, vmax, speed = self._class_speed(tag, obs)
             eff = effective_action(mean, self.low[i], self.high[i], speed, vmax, self.cfg.dt_s)
             mean = eff + (mean - mean.detach())  # the clipped value, the mean's own gradient
         model = self.agents.dmps

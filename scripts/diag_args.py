@@ -35,3 +35,11 @@ def run_and_report(opt: argparse.Namespace, controller, cfg, detail: str = ""):
         f"collisions {m['collision_rate']['value']:.1f}%, success {m['success_rate']['value']:.1f}%"
     )
     return res
+
+
+def override_alpha(policy, alpha: float | None) -> None:
+    """Sets a DMPS policy's correction step size (``--alpha``); None leaves the trained one."""
+    import dataclasses
+
+    if alpha is not None:
+        policy.agents.dmps.cfg = dataclasses.replace(policy.agents.dmps.cfg, alpha=alpha)

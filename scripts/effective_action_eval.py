@@ -14,10 +14,8 @@ validation figures as ``eval_by_class.py`` does, with and without it. A diagnost
 shipped policy is unchanged.
 """
 
-import dataclasses
-
 import torch
-from diag_args import checkpoint_parser
+from diag_args import checkpoint_parser, override_alpha
 
 from dmps_verify.policies import load_policy
 from dmps_verify.simulate import run_episodes, scenarios_for
@@ -44,8 +42,7 @@ if opt.accel_only or opt.robot_alpha is not None:
 
     policies.correct = scaled
 pol = load_policy(opt.folder, opt.name)
-if opt.alpha is not None:
-    pol.agents.dmps.cfg = dataclasses.replace(pol.agents.dmps.cfg, alpha=opt.alpha)
+override_alpha(pol, opt.alpha)
 cfg = pol.cfg
 
 

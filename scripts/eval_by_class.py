@@ -11,9 +11,7 @@ shared per class), so a model trained at one density can be run at another. ``--
 DMPS model's correction step size. A diagnostic for docs/RESULTS.md.
 """
 
-import dataclasses
-
-from diag_args import checkpoint_parser
+from diag_args import checkpoint_parser, override_alpha
 
 from dmps_verify.policies import load_policy
 from dmps_verify.simulate import run_episodes, scenarios_for
@@ -24,8 +22,7 @@ parser.add_argument("--alpha", type=float, default=None)
 opt = parser.parse_args()
 
 pol = load_policy(opt.folder, opt.name)
-if opt.alpha is not None:
-    pol.agents.dmps.cfg = dataclasses.replace(pol.agents.dmps.cfg, alpha=opt.alpha)
+override_alpha(pol, opt.alpha)
 res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), pol, pol.cfg)
 o, m = res.outcomes, res.metrics
 rate = {k: m[f"{k}_collision_rate"]["value"] for k in ("vr", "vv", "rr")}

@@ -11,10 +11,8 @@ distance). Scenarios come from the validation seeds (20,000,000 on) by default; 
 DMPS model's correction step size. A diagnostic for docs/RESULTS.md.
 """
 
-import dataclasses
-
 import torch
-from diag_args import checkpoint_parser, run_and_report
+from diag_args import checkpoint_parser, override_alpha, run_and_report
 
 from dmps_verify.policies import load_policy
 from sim.geometry import pairwise_signed_distance
@@ -26,8 +24,7 @@ parser = checkpoint_parser(__doc__)
 parser.add_argument("--alpha", type=float, default=None)
 opt = parser.parse_args()
 pol = load_policy(opt.folder)
-if opt.alpha is not None:
-    pol.agents.dmps.cfg = dataclasses.replace(pol.agents.dmps.cfg, alpha=opt.alpha)
+override_alpha(pol, opt.alpha)
 
 batches = []  # one list of per-step records per batch of episodes
 
@@ -43,7 +40,9 @@ class Probe:
         return pol(batch, state, obs)
 
 
-run_and_report(opt, Probe(), pol.cfg, detail=f"alpha {pol.agents.dmps.cfg.alpha if opt.alpha else 'as trained'}: ")
+run_and_report(
+    opt, Probe(), pol.cfg, detail=f"alpha {pol.agents.dmps.cfg.alpha if opt.alpha is not None else 'as trained'}: "
+)
 n_timed_out = n_moving = n_near = 0
 stand_s, stand_where, free_v, all_v = [], [], [], []
 for rec in batches:
