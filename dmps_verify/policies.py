@@ -14,7 +14,7 @@ import torch
 
 from controllers.action_mask import ROBOT_BRAKE_INDEX, VEHICLE_BRAKE_INDEX, action_mask, robot_actions, vehicle_actions
 from controllers.dmps import CorrectionResult, correct
-from controllers.variants import sim_config_for, variant_spec
+from controllers.variants import variant_spec
 from dmps_verify import checkpoint
 from dmps_verify.train import Agents, TrainArgs
 from sim.config import SimConfig
@@ -91,15 +91,7 @@ def load_policy(directory: str | Path, name: str = "final") -> LoadedPolicy:
             f"{directory}/{name}: weights do not fit the recorded config ({exc})"
         ) from None
     agents.eval()
-    cfg = sim_config_for(
-        spec,
-        SimConfig(
-            lidar_beams=args.lidar_beams,
-            encounter_features=args.encounter_features,
-            object_ranking=args.object_ranking,
-            safety_cost="closing" if args.held_cost == "closing" else "separation",
-        ),
-    )
+    cfg = args.sim_config(spec)
     return LoadedPolicy(args.variant, args, agents, cfg, info["n_vehicles"])
 
 

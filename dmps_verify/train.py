@@ -19,7 +19,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -34,7 +34,7 @@ from controllers.action_mask import (
 )
 from controllers.dmps import DMPSConfig, DMPSModel, correct, dmps_losses, held_action_loss
 from controllers.policy import CategoricalActor, Critic, GaussianActor, ValueNorm
-from controllers.variants import VARIANTS, sim_config_for, variant_spec
+from controllers.variants import VARIANTS, VariantSpec, sim_config_for, variant_spec
 from dmps_verify import checkpoint
 from sim.config import RobotParams, SimConfig, VehicleParams
 from sim.env import IntersectionEnv
@@ -120,6 +120,10 @@ class TrainArgs:
     ``approach``: the nearest over the next 3 s at constant velocities, which halved DMPS-MAPPO's
     collisions on seed 0, docs/RESULTS.md). Checkpoints written before it existed load with
     ``distance``."""
+    clock: bool = False
+    """``SimConfig.clock_feature``: the time left in the episode as the observation's last entry."""
+    timeout_penalty: float = 0.0
+    """``RewardConfig.timeout``: the penalty to an agent the episode limit ends on its way."""
     dmps_latent: int = 64
     """Latent size of the shipped DMPS model (the paper's 256 is ``--dmps-latent 256``)."""
     dmps_hidden: int = 64
@@ -215,6 +219,20 @@ class TrainArgs:
     """Iterations between checkpoints."""
     compile: bool = False
     """Compile the simulator's heavy kernels."""
+
+    def sim_config(self, spec: VariantSpec) -> SimConfig:
+        """The simulator these settings train (and evaluate) the variant ``spec`` in."""
+        cfg = sim_config_for(
+            spec,
+            SimConfig(
+                lidar_beams=self.lidar_beams,
+                encounter_features=self.encounter_features,
+                object_ranking=self.object_ranking,
+                safety_cost="closing" if self.held_cost == "closing" else "separation",
+                clock_feature=self.clock,
+            ),
+        )
+        return replace(cfg, reward=replace(cfg.reward, timeout=self.timeout_penalty))
 
     def robot_value(self, name: str):
         """The robots' setting ``robot_<name>``, or ``name``'s where that is None."""
@@ -534,15 +552,7 @@ class Trainer:
     def __init__(self, args: TrainArgs):
         self.args = args
         self.spec = variant_spec(args.variant)
-        self.cfg = sim_config_for(
-            self.spec,
-            SimConfig(
-                lidar_beams=args.lidar_beams,
-                encounter_features=args.encounter_features,
-                object_ranking=args.object_ranking,
-                safety_cost="closing" if args.held_cost == "closing" else "separation",
-            ),
-        )
+        self.cfg = args.sim_config(self.spec)
         torch.manual_seed(args.seed)
         self.gen = torch.Generator().manual_seed(args.seed)
         n_v, n_r = DENSITIES[args.density]

@@ -86,6 +86,10 @@ class RewardConfig:
     """Penalty when the agent collides (it then ends)."""
     offroad: float = 5.0
     """Penalty when a vehicle leaves the road (it then ends)."""
+    timeout: float = 0.0
+    """Penalty to each agent still on its way when the episode limit ends it. 0 by default: a timed-out
+    agent then only misses the goal reward. Pair it with ``SimConfig.clock_feature``: an agent without a
+    clock cannot see the limit coming."""
 
     def __post_init__(self) -> None:
         _check_positive(self, "safe_distance_vr_m", "safe_distance_vv_m", "safe_distance_rr_m")
@@ -142,6 +146,10 @@ class SimConfig:
     """Append the encounter features of ``sim.spaces.ENCOUNTER_FEATURES`` to each object of the list
     (near-field closeness, time to and clearance at the closest approach under constant velocity).
     Off, the object list is the 9 raw features of the first checkpoints (docs/RESULTS.md)."""
+    clock_feature: bool = False
+    """Append the time left in the episode, (limit - t) / limit in [0, 1], as the last entry of every
+    agent's observation (``sim.spaces.CLOCK_FEATURE``). Off, an agent cannot tell how close the limit
+    is (the first checkpoints, docs/RESULTS.md)."""
     chunk_size: int = 64
     """The step processes the batch in chunks of this many scenarios (memory traffic)."""
     vehicle: VehicleParams = field(default_factory=VehicleParams)

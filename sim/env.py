@@ -154,6 +154,9 @@ class IntersectionEnv:
                 state.pos_m, state.heading_rad, batch.half_extent_m, state.active, cfg.lidar_beams, cfg.lidar_range_m
             )
             feats.append(scan / cfg.lidar_range_m)
+        if cfg.clock_feature:
+            left = 1.0 - state.step.to(state.speed_mps.dtype) / cfg.max_steps
+            feats.append(left.clamp(0.0, 1.0)[:, None, None].expand(-1, state.speed_mps.shape[1], 1))
         obs = torch.cat(feats, -1)
         return torch.where(state.active[..., None], obs, 0.0)
 

@@ -12,7 +12,8 @@
   (a jerk penalty: the change of the command over one step, scaled so that a full swing is 1).
 - r_proximity = -w_prox * sum_j w_type(i, j) * relu(1 - d_ij / d_safe,type)^2 with d_ij the
   signed distance between footprints; vehicle-robot pairs weigh most.
-- r_collision = -w_collision and r_offroad = -w_offroad on the step the agent ends so.
+- r_collision = -w_collision and r_offroad = -w_offroad on the step the agent ends so, and
+  r_timeout = -w_timeout on the last step of the episode to each agent still on its way.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import torch
 
 from sim.config import RewardConfig
 
-TERMS = ("goal", "progress", "lane", "time", "comfort", "proximity", "collision", "offroad")
+TERMS = ("goal", "progress", "lane", "time", "comfort", "proximity", "collision", "offroad", "timeout")
 
 
 def pair_weights(is_vehicle: torch.Tensor, cfg: RewardConfig, dtype) -> tuple[torch.Tensor, torch.Tensor]:
@@ -47,6 +48,7 @@ def reward_terms(
     offroad: torch.Tensor,
     progress_frac: torch.Tensor | None = None,
     lane_gain: torch.Tensor | None = None,
+    timed_out: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Per-agent terms, each (B, N); zero for agents that were not active this step.
 
@@ -59,6 +61,7 @@ def reward_terms(
         progress_frac: (B, N) fraction of the route covered in this step (zero if not given).
         lane_gain: (B, N) decrease of |lateral offset| / lane width in this step (vehicles; zero
             for robots and if not given).
+        timed_out: (B, N) agents the episode limit ends on this step (none if not given).
     """
     dtype = pair_sd.dtype
     act = active.to(dtype)
@@ -74,4 +77,5 @@ def reward_terms(
         "proximity": -cfg.proximity * closeness * act,
         "collision": -cfg.collision * collided.to(dtype),
         "offroad": -cfg.offroad * offroad.to(dtype),
+        "timeout": -cfg.timeout * (timed_out.to(dtype) if timed_out is not None else torch.zeros_like(act)),
     }

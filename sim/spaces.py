@@ -41,6 +41,10 @@ approach under constant velocities / 8 s (clipped to [0, 8] s; 0 when separating
 exp(-clearance / 2 m) at that point (clearance: centre distance less both bounding radii)."""
 
 
+CLOCK_FEATURE = "time_left"
+"""Appended last when ``SimConfig.clock_feature`` is on: (episode limit - t) / episode limit."""
+
+
 def object_features(cfg: SimConfig) -> tuple[str, ...]:
     """The per-object feature names of the observation under ``cfg``."""
     return OBJECT_FEATURES + (ENCOUNTER_FEATURES if cfg.encounter_features else ())
@@ -93,11 +97,12 @@ def denormalize_action(a_norm: torch.Tensor, low: torch.Tensor, high: torch.Tens
 
 
 def obs_dim(cfg: SimConfig) -> int:
-    return len(PROPRIO_FEATURES) + cfg.k_nearest * len(object_features(cfg)) + cfg.lidar_beams
+    n = len(PROPRIO_FEATURES) + cfg.k_nearest * len(object_features(cfg)) + cfg.lidar_beams
+    return n + int(cfg.clock_feature)
 
 
 def observation_space(cfg: SimConfig) -> gymnasium.spaces.Box:
-    """The same layout for both classes: proprioception, object list, LiDAR."""
+    """The same layout for both classes: proprioception, object list, LiDAR (then the clock, if on)."""
     return gymnasium.spaces.Box(-np.inf, np.inf, shape=(obs_dim(cfg),), dtype=np.float32)
 
 

@@ -211,6 +211,7 @@ class Stepper:
             offroad,
             (s_new - state.s_m) / batch.route_length_m,
             torch.where(iv, (off_before.abs() - off_after.abs()) / LANE_WIDTH_M, 0.0),
+            acted & ~collided & ~offroad & ~finished & (state.step[:, None] + 1 >= cfg.max_steps),
         )
 
         # Episode statistics (vehicles: energy and jerk).

@@ -191,3 +191,34 @@ def test_approach_ranking_lists_the_closing_agent_first():
     assert idx[0, 0].tolist()[:2] == [2, 1] and ok[0, 0].tolist() == [True, True, False]
     with pytest.raises(ValueError, match="object_ranking"):
         SimConfig(object_ranking="nearest")
+
+
+def test_clock_feature_and_timeout_penalty():
+    from dataclasses import replace
+
+    from sim.config import RewardConfig
+    from sim.state import FINISHED
+
+    base = SimConfig(lidar_beams=0, episode_limit_s=2.0)
+    cfg = replace(base, clock_feature=True, reward=replace(RewardConfig(), timeout=3.0))
+    # A robot due at once and one due after the limit (so it stays waiting, its observation zero).
+    scen = [Scenario((AgentSpec("robot", 0.0, 0, 1, 1.0), AgentSpec("robot", 5.0, 1, 1, 1.0)))]
+    plain = IntersectionEnv(base, n_vehicles=0, n_robots=2, dtype=D)
+    clocked = IntersectionEnv(cfg, n_vehicles=0, n_robots=2, dtype=D)
+    o_plain, o_clock = plain.reset(scen), clocked.reset(scen)
+    assert o_clock.shape[-1] == o_plain.shape[-1] + 1 == clocked.obs_dim
+    active = clocked.state.active[0]
+    assert active.tolist() == [True, False] and (o_clock[0, active, -1] == 1.0).all() and (o_clock[0, ~active, -1] == 0).all()
+    torch.testing.assert_close(o_clock[..., :-1], o_plain)
+    for k in range(1, 21):
+        act = scripted_action(clocked.batch, clocked.state, clocked.cfg)
+        r_plain, r_clock = plain.step(act), clocked.step(act)
+        on = clocked.state.active[0]
+        torch.testing.assert_close(r_clock.obs[0, on, -1], torch.full((int(on.sum()),), 1 - k / 20, dtype=D))
+        if k < 20:  # the penalty falls on the last step only
+            torch.testing.assert_close(r_clock.reward, r_plain.reward)
+    # The robot cannot finish 22 m in 2 s: it is charged on the last step; the waiting one is not.
+    assert not (clocked.state.status == FINISHED).any()
+    charged = r_clock.terms["timeout"] != 0
+    assert charged.tolist() == [[True, False]] and torch.equal(charged, r_clock.acted)
+    torch.testing.assert_close(r_clock.reward - r_plain.reward, -3.0 * r_clock.acted.to(D))
