@@ -586,3 +586,17 @@ def test_robot_gamma_discounts_the_robots_only():
     assert torch.equal(adv0[..., :nv], adv1[..., :nv])
     assert not torch.allclose(adv0[..., nv:][acted[..., nv:]], adv1[..., nv:][acted[..., nv:]])
     assert torch.equal(Trainer(TrainArgs(variant="vanilla", num_envs=2, robot_gamma=0.5)).gamma, tr.gamma)
+
+
+def test_the_clock_and_the_timeout_penalty_reach_the_simulator_and_the_loaded_policy(tmp_path):
+    from controllers.variants import variant_spec
+
+    cfg = TrainArgs(variant="rs", clock=True, timeout_penalty=2.0).sim_config(variant_spec("rs"))
+    assert cfg.clock_feature and cfg.reward.timeout == 2.0
+    assert cfg.reward.proximity == variant_spec("rs").reward.proximity  # rs keeps its own shaping
+    out = tmp_path / "m"
+    assert main(["train", "--variant", "vanilla", "--out", str(out), *TINY, "--set", "clock=true"]) == 0
+    pol = load_policy(out)
+    assert pol.cfg.clock_feature and pol.cfg.reward.timeout == 0.0
+    doc = json.loads((out / "final.json").read_text())
+    assert doc["info"]["obs_dim"] == Trainer(TrainArgs(variant="vanilla", num_envs=2)).env.obs_dim + 1
