@@ -208,7 +208,8 @@ def test_clock_feature_and_timeout_penalty():
     o_plain, o_clock = plain.reset(scen), clocked.reset(scen)
     assert o_clock.shape[-1] == o_plain.shape[-1] + 1 == clocked.obs_dim
     active = clocked.state.active[0]
-    assert active.tolist() == [True, False] and (o_clock[0, active, -1] == 1.0).all() and (o_clock[0, ~active, -1] == 0).all()
+    assert active.tolist() == [True, False]
+    assert (o_clock[0, active, -1] == 1.0).all() and (o_clock[0, ~active, -1] == 0).all()
     torch.testing.assert_close(o_clock[..., :-1], o_plain)
     for k in range(1, 21):
         act = scripted_action(clocked.batch, clocked.state, clocked.cfg)
