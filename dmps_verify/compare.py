@@ -60,7 +60,7 @@ class Recording:
     obs: list[torch.Tensor]
     """(N, O) per step."""
     nominal: list[torch.Tensor]
-    """(N, 2) normalised."""
+    """(N, 2) normalised, as the safety layer receives it (``LoadedPolicy.executed_nominal``)."""
     poses: np.ndarray
     """(T, N, 3)."""
     on_map: np.ndarray
@@ -82,7 +82,7 @@ def record_episode(scenario: Scenario, policy) -> Recording:
         st = env.state
         scenes.append(scene_from_state(env.batch, st, 0, cfg))
         obs_l.append(obs[0].clone())
-        nom_l.append(policy.nominal(obs, len(scenario.vehicles))[0].clone())
+        nom_l.append(policy.executed_nominal(env.batch, st, obs)[0].clone())
         poses.append(torch.cat((st.pos_m[0], st.heading_rad[0, :, None]), -1).numpy().copy())
         status.append(st.status[0].numpy().copy())
         if bool(env.done().all()):

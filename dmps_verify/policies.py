@@ -16,7 +16,7 @@ from controllers.action_mask import ROBOT_BRAKE_INDEX, VEHICLE_BRAKE_INDEX, acti
 from controllers.dmps import CorrectionResult, correct
 from controllers.variants import sim_config_for, variant_spec
 from dmps_verify import checkpoint
-from dmps_verify.train import Agents, TrainArgs
+from dmps_verify.train import Agents, TrainArgs, effective_action
 from sim.config import SimConfig
 from sim.spaces import denormalize_action, slot_action_bounds
 
@@ -47,6 +47,22 @@ class LoadedPolicy:
         mr = self.agents.actor_r.mean(obs[:, nv:])
         return torch.cat((mv, torch.cat((mr, torch.zeros_like(mr)), -1)), 1).clamp(-1.0, 1.0)
 
+    @torch.no_grad()
+    def executed_nominal(self, batch, state, obs: torch.Tensor) -> torch.Tensor:
+        """(B, N, 2) ``nominal`` as the safety layer receives it. Under ``TrainArgs.effective_nominal`` the
+        acceleration of each active agent is clipped to what the dynamics can do at its speed
+        (``dmps_verify.train.effective_action``), as in training: the motion is the same, and the latent
+        model was trained on such commands only."""
+        nv = int(batch.is_vehicle.sum())
+        a = self.nominal(obs, nv)
+        if not (self.args.effective_nominal and variant_spec(self.variant).uses_dmps_model):
+            return a
+        low, high = slot_action_bounds(self.cfg, batch.is_vehicle, obs.dtype)
+        v, r = self.cfg.vehicle, self.cfg.robot
+        vmax = torch.where(batch.is_vehicle, v.speed_max_mps, r.speed_max_mps).to(obs.dtype)
+        eff = effective_action(a, low, high, state.speed_mps.to(obs.dtype), vmax, self.cfg.dt_s)
+        return torch.where(state.active[..., None], eff, a)
+
     def __call__(self, batch, state, obs: torch.Tensor) -> torch.Tensor:
         spec = variant_spec(self.variant)
         low, high = slot_action_bounds(self.cfg, batch.is_vehicle, obs.dtype)
@@ -60,7 +76,7 @@ class LoadedPolicy:
                 iv = torch.where(any_v[..., 0], iv, VEHICLE_BRAKE_INDEX)
                 ir = torch.where(any_r[..., 0], ir, ROBOT_BRAKE_INDEX)
                 return torch.cat((vehicle_actions()[iv], robot_actions()[ir]), 1).to(obs.dtype)
-        a = self.nominal(obs, nv)
+        a = self.executed_nominal(batch, state, obs)
         mask = (high > low).to(obs.dtype)
         if spec.correction == "gradient":
             res = correct(self.agents.dmps, obs, a, mask)

@@ -10,8 +10,8 @@ same holds over the whole horizon. There the simulator's cost is flat in the com
 critic's dC/da at a saturated command is noise: the gradient step cannot find the brake. This replaces the
 nominal acceleration by its effective value, ``clip(a, -v / dt, (v_max - v) / dt)``
 (``dmps_verify.train.effective_action``), before the correction (the motion is unchanged), and reports the
-validation figures as ``eval_by_class.py`` does, with and without it. A diagnostic for docs/RESULTS.md; the
-shipped policy is unchanged.
+validation figures as ``eval_by_class.py`` does, with and without it. A diagnostic for docs/RESULTS.md. A policy
+trained with ``effective_nominal`` does this itself (``LoadedPolicy.executed_nominal``), so for it both runs agree.
 """
 
 import torch

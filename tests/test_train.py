@@ -586,3 +586,42 @@ def test_robot_gamma_discounts_the_robots_only():
     assert torch.equal(adv0[..., :nv], adv1[..., :nv])
     assert not torch.allclose(adv0[..., nv:][acted[..., nv:]], adv1[..., nv:][acted[..., nv:]])
     assert torch.equal(Trainer(TrainArgs(variant="vanilla", num_envs=2, robot_gamma=0.5)).gamma, tr.gamma)
+
+
+@pytest.mark.parametrize("effective", [False, True])
+def test_a_policy_trained_on_effective_commands_is_evaluated_on_them(tmp_path, monkeypatch, effective):
+    from dmps_verify.compare import record_episode
+    from sim.env import IntersectionEnv
+    from sim.scenario import generate
+    from sim.spaces import denormalize_action, slot_action_bounds
+
+    out = tmp_path / "m"
+    flag = f"effective_nominal={effective}"
+    assert main(["train", "--variant", "dmps", "--out", str(out), *TINY, "--set", flag]) == 0
+    pol = load_policy(out)
+    env = IntersectionEnv(pol.cfg, 10, 15)
+    obs = env.reset([generate("dense", 3)])
+    for _ in range(40):  # until some agents are on their way
+        obs = env.step(pol(env.batch, env.state, obs)).obs
+    st, on = env.state, env.state.active[0]
+    assert on.any()
+    braking = torch.zeros(1, 25, 2)
+    braking[..., 0] = -1.0  # full braking: at standstill (forced below) it moves nobody
+    monkeypatch.setattr(type(pol), "nominal", lambda self, o, n_vehicles=None: braking.clone())
+    st.speed_mps[0, :] = 0.0
+    got = pol.executed_nominal(env.batch, st, obs)
+    low, high = slot_action_bounds(pol.cfg, env.batch.is_vehicle)
+    accel = denormalize_action(got, low, high)[0, :, 0]
+    if effective:  # clipped to 0 m/s^2 for the active agents, as in training; the waiting ones keep theirs
+        assert torch.allclose(accel[on], torch.zeros(int(on.sum())), atol=1e-5)
+        assert torch.equal(got[0, ~on], braking[0, ~on])
+    else:
+        assert torch.equal(got, braking)
+    # The comparison records what the safety layer receives.
+    monkeypatch.undo()
+    seen = []
+    real = type(pol).executed_nominal
+    monkeypatch.setattr(type(pol), "executed_nominal", lambda self, *a: seen.append(real(self, *a)) or seen[-1])
+    rec = record_episode(generate("light", 0), pol)
+    assert len(rec.nominal) == len(seen[::2]) > 1
+    assert all(torch.equal(r, s[0]) for r, s in zip(rec.nominal, seen[::2], strict=True))
