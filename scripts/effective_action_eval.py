@@ -14,13 +14,13 @@ validation figures as ``eval_by_class.py`` does, with and without it. A diagnost
 trained with ``effective_nominal`` does this itself (``LoadedPolicy.executed_nominal``), so for it both runs agree.
 """
 
-import torch
+import dataclasses
+
 from diag_args import checkpoint_parser, override_alpha
 
 from dmps_verify.policies import load_policy
 from dmps_verify.simulate import run_episodes, scenarios_for
-from dmps_verify.train import effective_action, step_mask
-from sim.spaces import slot_action_bounds
+from dmps_verify.train import step_mask
 
 parser = checkpoint_parser(__doc__)
 parser.add_argument("--effective-only", action="store_true", help="skip the run as shipped (half the time)")
@@ -46,30 +46,10 @@ override_alpha(pol, opt.alpha)
 cfg = pol.cfg
 
 
-class Effective:
-    """The policy with its nominal acceleration projected onto the effective range before the correction."""
+effective = dataclasses.replace(pol, args=dataclasses.replace(pol.args, effective_nominal=True))
+"""The same weights, with the clip of ``LoadedPolicy.executed_nominal`` before the correction."""
 
-    def __init__(self, policy):
-        self.policy = policy
-        self.nominal = policy.nominal
-
-    def __call__(self, batch, state, obs):
-        low, high = slot_action_bounds(cfg, batch.is_vehicle, obs.dtype)
-        vmax = torch.where(batch.is_vehicle, cfg.vehicle.speed_max_mps, cfg.robot.speed_max_mps).to(obs.dtype)
-        v = state.speed_mps
-
-        def nominal(o, n_vehicles=None):
-            a = self.nominal(o, n_vehicles)
-            return torch.where(state.active[..., None], effective_action(a, low, high, v, vmax, cfg.dt_s), a)
-
-        self.policy.nominal = nominal
-        try:
-            return self.policy(batch, state, obs)
-        finally:
-            self.policy.nominal = self.nominal
-
-
-runs = (("as shipped", pol), ("effective nominal", Effective(pol)))
+runs = (("as shipped", pol), ("effective nominal", effective))
 for label, controller in runs[1:] if opt.effective_only else runs:
     res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), controller, cfg)
     m, o = res.metrics, res.outcomes
