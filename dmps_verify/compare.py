@@ -111,7 +111,7 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
     if not scene.active[i]:
         raise ValueError(f"agent {i} is not active at step {t} (t = {t * rec.cfg.dt_s:.1f} s)")
     veh = bool(scene.is_vehicle[i])
-    mask = (rec.high[i] > rec.low[i]).to(rec.obs[t].dtype)
+    mask = policy.correction_mask(torch.as_tensor(bool(scene.is_vehicle[i])), rec.low[i], rec.high[i])
     a_n_t = rec.nominal[t][i]
     res = correct(policy.agents.dmps, rec.obs[t][i][None], a_n_t[None], mask)
     a_n = a_n_t.double().numpy()
@@ -271,7 +271,7 @@ def critical_states(rec: Recording, policy, correction_min: float = 0.05, ttc_s:
         act = np.nonzero(scene.active)[0]
         if act.size == 0:
             continue
-        mask = (rec.high > rec.low).to(rec.obs[t].dtype)
+        mask = policy.correction_mask(torch.as_tensor(scene.is_vehicle), rec.low, rec.high)
         res = correct(policy.agents.dmps, rec.obs[t][None], rec.nominal[t][None], mask)
         moved = (res.corrected[0] - rec.nominal[t]).norm(dim=-1).numpy()
         rel_p = scene.pos_m[None] - scene.pos_m[:, None]  # (N, N, 2): j relative to i

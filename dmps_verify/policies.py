@@ -16,9 +16,9 @@ from controllers.action_mask import ROBOT_BRAKE_INDEX, VEHICLE_BRAKE_INDEX, acti
 from controllers.dmps import CorrectionResult, correct
 from controllers.variants import variant_spec
 from dmps_verify import checkpoint
-from dmps_verify.train import Agents, TrainArgs, effective_action
+from dmps_verify.train import Agents, TrainArgs, effective_action, step_mask
 from sim.config import SimConfig
-from sim.spaces import denormalize_action, slot_action_bounds
+from sim.spaces import denormalize_action, slot_action_bounds, slot_speed_max
 
 MODELS_DIR = Path(__file__).parent / "models"
 """Shipped checkpoints: ``models/<variant>/seed<k>/final.{safetensors,json}``."""
@@ -58,10 +58,16 @@ class LoadedPolicy:
         if not (self.args.effective_nominal and variant_spec(self.variant).uses_dmps_model):
             return a
         low, high = slot_action_bounds(self.cfg, batch.is_vehicle, obs.dtype)
-        v, r = self.cfg.vehicle, self.cfg.robot
-        vmax = torch.where(batch.is_vehicle, v.speed_max_mps, r.speed_max_mps).to(obs.dtype)
+        vmax = slot_speed_max(self.cfg, batch.is_vehicle, obs.dtype)
         eff = effective_action(a, low, high, state.speed_mps.to(obs.dtype), vmax, self.cfg.dt_s)
         return torch.where(state.active[..., None], eff, a)
+
+    def correction_mask(self, is_vehicle: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+        """(..., 2) the mask ``controllers.dmps.correct`` takes for agents of the given classes and action
+        bounds: 1 on each used component, scaled by the step the checkpoint trained with
+        (``TrainArgs.vehicle_steer_step``, ``robot_step``; both 1 for the shipped models)."""
+        used = (high > low).to(low.dtype)
+        return step_mask(used, is_vehicle, self.args.vehicle_steer_step, self.args.robot_step)
 
     def __call__(self, batch, state, obs: torch.Tensor) -> torch.Tensor:
         spec = variant_spec(self.variant)
@@ -77,9 +83,8 @@ class LoadedPolicy:
                 ir = torch.where(any_r[..., 0], ir, ROBOT_BRAKE_INDEX)
                 return torch.cat((vehicle_actions()[iv], robot_actions()[ir]), 1).to(obs.dtype)
         a = self.executed_nominal(batch, state, obs)
-        mask = (high > low).to(obs.dtype)
         if spec.correction == "gradient":
-            res = correct(self.agents.dmps, obs, a, mask)
+            res = correct(self.agents.dmps, obs, a, self.correction_mask(batch.is_vehicle, low, high))
             self.last_correction = res
             a = torch.where(state.active[..., None], res.corrected, a)
         elif spec.correction == "fixed":

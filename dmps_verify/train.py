@@ -41,7 +41,7 @@ from sim.env import IntersectionEnv
 from sim.geometry import box_corners
 from sim.map import ROAD_EDGE_Y_M
 from sim.scenario import DENSITIES, generate
-from sim.spaces import PROPRIO_FEATURES, denormalize_action, normalize_action
+from sim.spaces import PROPRIO_FEATURES, denormalize_action, normalize_action, slot_speed_max
 
 N_PROPRIO = len(PROPRIO_FEATURES)
 
@@ -515,7 +515,7 @@ def held_action_costs(
     half = batch.half_extent_m
     w_all, d_all = pair_weights(batch.is_vehicle, cfg.reward, pos.dtype)
     w, d_safe = w_all[i], d_all[i]  # (S, N)
-    v_ref = torch.where(veh, 0.5 * vc.speed_max_mps, 0.5 * rc.speed_max_mps)  # (S,) as sim.safety
+    v_ref = 0.5 * slot_speed_max(cfg, veh)  # (S,) as sim.safety
     target = torch.zeros(n_s, k_n, horizon)
     valid = torch.zeros(n_s, k_n, horizon, dtype=torch.bool)
     for k in range(1, horizon + 1):
@@ -575,7 +575,7 @@ class Trainer:
         used = (self.high > self.low).float()  # (N, 2) used components
         self.mask = step_mask(used, self.env.is_vehicle, args.vehicle_steer_step, args.robot_step)
         self.gamma = torch.where(self.env.is_vehicle, args.gamma, args.robot_value("gamma"))  # (N,) per class
-        self.speed_max = torch.where(self.env.is_vehicle, self.cfg.vehicle.speed_max_mps, self.cfg.robot.speed_max_mps)
+        self.speed_max = slot_speed_max(self.cfg, self.env.is_vehicle)
         self.iteration = 0
         self.agent_steps = 0
         self.next_scenario = 0

@@ -20,7 +20,6 @@ from diag_args import checkpoint_parser, override_alpha
 
 from dmps_verify.policies import load_policy
 from dmps_verify.simulate import run_episodes, scenarios_for
-from dmps_verify.train import step_mask
 
 parser = checkpoint_parser(__doc__)
 parser.add_argument("--effective-only", action="store_true", help="skip the run as shipped (half the time)")
@@ -29,22 +28,17 @@ parser.add_argument("--alpha", type=float, default=None, help="override the corr
 parser.add_argument("--accel-only", action="store_true", help="the correction moves the acceleration only")
 parser.add_argument("--robot-alpha", type=float, default=None, help="the robots' step size (default: alpha)")
 opt = parser.parse_args()
-if opt.accel_only or opt.robot_alpha is not None:
-    import dmps_verify.policies as policies
-
-    def scaled(model, obs, a, mask, _correct=policies.correct):
-        """``correct`` with the step per component, as training's ``TrainArgs.vehicle_steer_step`` and
-        ``robot_step`` set it (``dmps_verify.train.step_mask``)."""
-        alpha = model.cfg.alpha
-        robot = (opt.robot_alpha if opt.robot_alpha is not None else alpha) / alpha
-        vehicle = mask[..., 1] > 0  # the robots' second component is unused
-        return _correct(model, obs, a, step_mask(mask, vehicle, 0.0 if opt.accel_only else 1.0, robot))
-
-    policies.correct = scaled
 pol = load_policy(opt.folder, opt.name)
 override_alpha(pol, opt.alpha)
 cfg = pol.cfg
-
+# The step per component, as training's TrainArgs.vehicle_steer_step and robot_step set it
+# (LoadedPolicy.correction_mask); either option overrides what the checkpoint trained with.
+steps = {}
+if opt.accel_only:
+    steps["vehicle_steer_step"] = 0.0
+if opt.robot_alpha is not None:
+    steps["robot_step"] = opt.robot_alpha / pol.agents.dmps.cfg.alpha
+pol = dataclasses.replace(pol, args=dataclasses.replace(pol.args, **steps))
 
 effective = dataclasses.replace(pol, args=dataclasses.replace(pol.args, effective_nominal=True))
 """The same weights, with the clip of ``LoadedPolicy.executed_nominal`` before the correction."""

@@ -149,7 +149,7 @@ class SimConfig:
     clock_feature: bool = False
     """Append the time left in the episode, (limit - t) / limit in [0, 1], as the last entry of every
     agent's observation (``sim.spaces.CLOCK_FEATURE``). Off, an agent cannot tell how close the limit
-    is (the first checkpoints, docs/RESULTS.md)."""
+    is (every shipped checkpoint; docs/RESULTS.md, sixteenth session)."""
     chunk_size: int = 64
     """The step processes the batch in chunks of this many scenarios (memory traffic)."""
     vehicle: VehicleParams = field(default_factory=VehicleParams)

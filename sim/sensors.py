@@ -12,7 +12,7 @@ import torch
 from sim.config import SimConfig
 from sim.geometry import lateral_offset, ray_box_distance, signed_distance, wrap_angle
 from sim.map import LANE_WIDTH_M, ROAD_EDGE_Y_M, ROAD_HALF_LENGTH_M
-from sim.spaces import normalize_action, object_features
+from sim.spaces import normalize_action, object_features, slot_speed_max
 
 
 def beam_offsets(n_beams: int, dtype=torch.float32) -> torch.Tensor:
@@ -65,7 +65,7 @@ def lidar_scan(
 def proprioception(state, batch, cfg: SimConfig, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
     """(B, N, 14) features in the order of ``sim.spaces.PROPRIO_FEATURES``."""
     iv = batch.is_vehicle.expand_as(state.speed_mps)
-    vmax = torch.where(iv, cfg.vehicle.speed_max_mps, cfg.robot.speed_max_mps)
+    vmax = slot_speed_max(cfg, iv)
     amax = torch.where(iv, -cfg.vehicle.accel_min_mps2, -cfg.robot.accel_min_mps2)
     # Lateral offset from the entry lane, positive to the left of travel (vehicles only).
     lateral = lateral_offset(state.pos_m, batch.entry_xy_m, batch.route_unit)

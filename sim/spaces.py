@@ -84,6 +84,12 @@ def slot_action_bounds(cfg: SimConfig, is_vehicle: torch.Tensor, dtype=torch.flo
     return torch.where(iv, lo_v, lo_r), torch.where(iv, hi_v, hi_r)
 
 
+def slot_speed_max(cfg: SimConfig, is_vehicle: torch.Tensor, dtype=None) -> torch.Tensor:
+    """Each slot's top speed (m/s), shaped as ``is_vehicle``; ``dtype`` None: torch's default."""
+    vmax = torch.where(is_vehicle, cfg.vehicle.speed_max_mps, cfg.robot.speed_max_mps)
+    return vmax if dtype is None else vmax.to(dtype)
+
+
 def normalize_action(action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
     """Physical -> normalised units; components with low == high map to 0."""
     span = high - low

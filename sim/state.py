@@ -15,6 +15,7 @@ import torch
 from sim.config import SimConfig
 from sim.map import IntersectionMap
 from sim.scenario import Scenario, spawn_pose
+from sim.spaces import slot_speed_max
 
 # Agent status codes.
 WAITING, ACTIVE, FINISHED, COLLIDED, OFFROAD, EMPTY = 0, 1, 2, 3, 4, 5
@@ -133,7 +134,7 @@ class SimState:
             v = getattr(self, f.name)
             if v.is_floating_point() and not torch.isfinite(v).all():
                 raise ValueError(f"SimState.{f.name} holds non-finite values")
-        vmax = torch.where(batch.is_vehicle, cfg.vehicle.speed_max_mps, cfg.robot.speed_max_mps)
+        vmax = slot_speed_max(cfg, batch.is_vehicle)
         if (self.speed_mps < 0).any() or (self.speed_mps > vmax + 1e-6).any():
             raise ValueError("SimState.speed_mps out of bounds")
 
@@ -185,7 +186,7 @@ def build_batch(
                 length[bi, j] = ln
                 lane_y[bi, j] = world.lanes[spec.route].centre_y_m if spec.kind == "vehicle" else 0.0
                 speed0[bi, j] = spec.speed_mps
-    vmax = torch.where(is_vehicle, v.speed_max_mps, r.speed_max_mps).to(dtype)
+    vmax = slot_speed_max(cfg, is_vehicle, dtype)
     return ScenarioBatch(
         is_vehicle=is_vehicle,
         half_extent_m=half,

@@ -27,7 +27,7 @@ from sim.geometry import box_corners, boxes_overlap, lateral_offset, pairwise_si
 from sim.map import LANE_WIDTH_M, ROAD_EDGE_Y_M
 from sim.reward import pair_weights, reward_terms
 from sim.safety import closing_weights, cost_from_distances
-from sim.spaces import normalize_action, slot_action_bounds
+from sim.spaces import normalize_action, slot_action_bounds, slot_speed_max
 from sim.state import ACTIVE, COLLIDED, FINISHED, OFFROAD, WAITING, ScenarioBatch, SimState
 
 SPAWN_EPS_S = 1e-6
@@ -77,8 +77,7 @@ class Stepper:
         self.pair_vr = ~self.pair_vv & ~self.pair_rr
         self.pairwise = pairwise_fn or pairwise_signed_distance
         self.n_vehicles = int(is_vehicle.sum())
-        vmax = torch.where(is_vehicle, cfg.vehicle.speed_max_mps, cfg.robot.speed_max_mps)
-        self.v_ref = (0.5 * vmax).to(dtype)
+        self.v_ref = 0.5 * slot_speed_max(cfg, is_vehicle, dtype)
 
     def _safety_cost(self, sd, both, pos, heading, speed) -> torch.Tensor:
         """(B, N) the ground-truth safety cost of ``sim.safety`` after the step (``cfg.safety_cost``)."""
@@ -193,6 +192,7 @@ class Stepper:
         offroad[:, :nv] = off_v
         offroad = offroad & acted & ~collided
         finished = acted & ~collided & ~offroad & (s_new >= batch.route_length_m)
+        ended = collided | offroad | finished  # each within ``acted``
 
         # 4. rewards (vehicles' routes are straight: the lane's centre line is the route line)
         off_before = lateral_offset(state.pos_m, batch.entry_xy_m, batch.route_unit)
@@ -211,7 +211,7 @@ class Stepper:
             offroad,
             (s_new - state.s_m) / batch.route_length_m,
             torch.where(iv, (off_before.abs() - off_after.abs()) / LANE_WIDTH_M, 0.0),
-            acted & ~collided & ~offroad & ~finished & (state.step[:, None] + 1 >= cfg.max_steps),
+            acted & ~ended & (state.step[:, None] + 1 >= cfg.max_steps),
         )
 
         # Episode statistics (vehicles: energy and jerk).
@@ -228,7 +228,6 @@ class Stepper:
         jerk_ok = veh_acted & had_prev
 
         step_next = state.step + running.long()
-        ended = collided | offroad | finished
         status = state.status
         status = torch.where(finished, FINISHED, status)
         status = torch.where(offroad, OFFROAD, status)

@@ -639,3 +639,35 @@ def test_a_policy_trained_on_effective_commands_is_evaluated_on_them(tmp_path, m
     rec = record_episode(generate("light", 0), pol)
     assert len(rec.nominal) == len(seen[::2]) > 1
     assert all(torch.equal(r, s[0]) for r, s in zip(rec.nominal, seen[::2], strict=True))
+
+
+def test_a_policy_is_evaluated_with_the_step_per_component_it_trained_with(tmp_path):
+    """``TrainArgs.vehicle_steer_step`` and ``robot_step`` scale the correction at evaluation as in
+    training (``LoadedPolicy.correction_mask``), not only in the trainer."""
+    from controllers.dmps import correct
+    from sim.env import IntersectionEnv
+    from sim.scenario import generate
+    from sim.spaces import slot_action_bounds
+
+    out = tmp_path / "m"
+    steps = ["--set", "vehicle_steer_step=0.0", "--set", "robot_step=2.0"]
+    assert main(["train", "--variant", "dmps", "--out", str(out), *TINY, *steps]) == 0
+    pol = load_policy(out)
+    assert (pol.args.vehicle_steer_step, pol.args.robot_step) == (0.0, 2.0)
+    env = IntersectionEnv(pol.cfg, 10, 15)
+    obs = env.reset([generate("dense", 3)])
+    for _ in range(40):  # until some agents of both classes are on their way
+        obs = env.step(pol(env.batch, env.state, obs)).obs
+    on, iv = env.state.active[0], env.batch.is_vehicle
+    assert (on & iv).any() and (on & ~iv).any()
+    pol(env.batch, env.state, obs)
+    res = pol.last_correction
+    low, high = slot_action_bounds(pol.cfg, iv)
+    plain = correct(pol.agents.dmps, obs, pol.executed_nominal(env.batch, env.state, obs), (high > low).float())
+    assert torch.equal(res.nominal, plain.nominal)
+    # The vehicles' steering is never moved; the robots' acceleration steps twice as far.
+    assert torch.equal(res.grad[0, iv, 1], torch.zeros(int(iv.sum())))
+    assert torch.equal(res.corrected[0, iv, 1], res.nominal[0, iv, 1])
+    torch.testing.assert_close(res.grad[0, ~iv, 0], 2.0 * plain.grad[0, ~iv, 0])
+    torch.testing.assert_close(res.grad[0, iv, 0], plain.grad[0, iv, 0])
+    assert plain.grad[0, ~iv, 0].abs().max() > 0 and plain.grad[0, iv, 1].abs().max() > 0
