@@ -111,7 +111,7 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
     if not scene.active[i]:
         raise ValueError(f"agent {i} is not active at step {t} (t = {t * rec.cfg.dt_s:.1f} s)")
     veh = bool(scene.is_vehicle[i])
-    mask = policy.correction_mask(torch.as_tensor(bool(scene.is_vehicle[i])), rec.low[i], rec.high[i])
+    mask = policy.correction_mask(torch.as_tensor(veh), rec.low[i], rec.high[i])
     a_n_t = rec.nominal[t][i]
     res = correct(policy.agents.dmps, rec.obs[t][i][None], a_n_t[None], mask)
     a_n = a_n_t.double().numpy()
