@@ -150,6 +150,10 @@ class TrainArgs:
     """Each agent's training reward also gets this times the mean progress term of the agents that
     acted in its scene (``team_credit``), so a robot that leaves a vehicle a gap shares its
     progress. 0: off (the shipped models)."""
+    team_progress_from: float = 0.0
+    """Share of the budget after which ``team_progress`` applies (0: from the start). With
+    ``curriculum=light:0.4``, 0.4 starts it with the dense traffic, after the vehicles have learnt to drive
+    on their own credit."""
     safety_samples: int = 1024
     """Samples of each minibatch the predicted-cost term is evaluated on."""
     dmps_columns: int = 384
@@ -278,6 +282,8 @@ class TrainArgs:
                 "TrainArgs: effective_bound_coef and robot_effective_bound_coef must be >= 0, got "
                 f"{self.effective_bound_coef}, {self.robot_effective_bound_coef}"
             )
+        if not 0 <= self.team_progress_from < 1:
+            raise ValueError(f"TrainArgs.team_progress_from must be in [0, 1), got {self.team_progress_from}")
         if not self.safety_tolerance >= 0:
             raise ValueError(f"TrainArgs.safety_tolerance must be >= 0, got {self.safety_tolerance}")
         if self.robot_safety_horizon is not None and self.robot_safety_horizon < 1:
@@ -596,6 +602,11 @@ class Trainer:
         self.stage = max(self.stage, due)
         return self.stages[self.stage][0]
 
+    def team_coef(self) -> float:
+        """``team_progress`` at the current point of the budget (0 before ``team_progress_from``)."""
+        started = self.agent_steps >= self.args.team_progress_from * self.args.steps
+        return self.args.team_progress if started else 0.0
+
     def _scenario(self):
         s = generate(self.density_now(), self.args.seed * 1_000_003 + self.next_scenario)
         self.next_scenario += 1
@@ -673,8 +684,8 @@ class Trainer:
                 )
                 cost = torch.where(self.env.is_vehicle, torch.maximum(cost, road), cost)
             reward = res.reward
-            if self.args.team_progress:
-                reward = team_credit(reward, res.terms["progress"], acted, self.args.team_progress)
+            if self.team_coef():
+                reward = team_credit(reward, res.terms["progress"], acted, self.team_coef())
             self.ep_return += torch.where(acted, reward, 0.0)
             next_obs = res.obs
             valid_next = self.env.state.active.clone()

@@ -189,6 +189,25 @@ def test_team_credit_adds_the_mean_progress_of_the_agents_that_acted():
     assert torch.allclose(out, torch.tensor([[1.4, 2.4, 3.0]]))
 
 
+def test_team_credit_starts_at_its_share_of_the_budget():
+    def rewards(**team):
+        tr = Trainer(TrainArgs(variant="vanilla", steps=10_000, num_envs=2, rollout_len=8, seed=3, **team))
+        tr.reset_all()
+        before = torch.stack(tr.rollout().reward)
+        tr.agent_steps = 6_000
+        return tr, before, torch.stack(tr.rollout().reward)
+
+    _, off_before, off_after = rewards()
+    tr, team_before, team_after = rewards(team_progress=1.0, team_progress_from=0.5)
+    assert torch.equal(team_before, off_before)
+    assert not torch.allclose(team_after, off_after)
+    assert tr.team_coef() == 1.0
+    tr.agent_steps = 4_999
+    assert tr.team_coef() == 0.0
+    with pytest.raises(ValueError, match="team_progress_from"):
+        TrainArgs(team_progress_from=1.0)
+
+
 def test_curriculum_draws_lighter_traffic_first_then_the_training_density():
     from dmps_verify.train import curriculum_stages
 
