@@ -267,11 +267,14 @@ def critical_states(rec: Recording, policy, correction_min: float = 0.05, ttc_s:
     than 0.1 m/s, and meeting within ``ttc_s`` at that rate. (Plain small separation is not
     enough: robots queued at a kerb stand within 2 m of each other and are trivially safe.)"""
     out = []
+    if not rec.scenes:
+        return out
+    # A slot keeps its class over an episode, so one mask serves every step.
+    mask = policy.correction_mask(torch.as_tensor(rec.scenes[0].is_vehicle), rec.low, rec.high)
     for t, scene in enumerate(rec.scenes):
         act = np.nonzero(scene.active)[0]
         if act.size == 0:
             continue
-        mask = policy.correction_mask(torch.as_tensor(scene.is_vehicle), rec.low, rec.high)
         res = correct(policy.agents.dmps, rec.obs[t][None], rec.nominal[t][None], mask)
         moved = (res.corrected[0] - rec.nominal[t]).norm(dim=-1).numpy()
         rel_p = scene.pos_m[None] - scene.pos_m[:, None]  # (N, N, 2): j relative to i

@@ -6,7 +6,9 @@ import json
 import math
 
 import numpy as np
+import torch
 
+from controllers.dmps import correct
 from controllers.nmpc import problem_from_scene, realisable
 from controllers.scene import cv_prediction, scene_from_agents
 from dmps_verify import compare as cmp
@@ -77,3 +79,20 @@ def test_compare_cli_writes_json_and_map(tmp_path):
     assert {"status", "starts", "spread", "solve_ms"} <= set(out["mpc"])
     assert {"status", "slack", "solve_ms"} <= set(out["cbf"])
     assert (tmp_path / "safe_set.png").stat().st_size > 1000
+
+
+def test_critical_states_holds_every_strongly_corrected_active_agent_and_only_active_ones():
+    policy = default_policy()
+    rec = cmp.record_episode(generate("light", 5), policy)
+    crit = cmp.critical_states(rec, policy, correction_min=0.05)
+    assert crit and len(set(crit)) == len(crit)
+    assert all(rec.scenes[t].active[i] for t, i in crit)
+    picked = set(crit)
+    for t in range(0, len(rec.scenes), 7):  # the correction's own test, step by step, on every 7th step
+        scene = rec.scenes[t]
+        mask = policy.correction_mask(torch.as_tensor(scene.is_vehicle), rec.low, rec.high)
+        res = correct(policy.agents.dmps, rec.obs[t][None], rec.nominal[t][None], mask)
+        moved = (res.corrected[0] - rec.nominal[t]).norm(dim=-1).numpy()
+        for i in np.nonzero(scene.active & (moved > 0.05))[0]:
+            assert (t, int(i)) in picked
+    assert len(cmp.critical_states(rec, policy, correction_min=10.0)) <= len(crit)
