@@ -150,6 +150,10 @@ class TrainArgs:
     """Each agent's training reward also gets this times the mean progress term of the agents that
     acted in its scene (``team_credit``), so a robot that leaves a vehicle a gap shares its
     progress. 0: off (the shipped models)."""
+    robot_team_progress: float | None = None
+    """The robots' ``team_progress`` (None: the same). With ``team_progress=0`` only the robots share the
+    scene's progress, and a vehicle's reward stays its own (team credit on both classes let vehicles of
+    some seeds learn to stand, docs/RESULTS.md)."""
     team_progress_from: float = 0.0
     """Share of the budget after which ``team_progress`` applies (0: from the start). With
     ``curriculum=light:0.4``, 0.4 starts it with the dense traffic, after the vehicles have learnt to drive
@@ -282,6 +286,11 @@ class TrainArgs:
                 "TrainArgs: effective_bound_coef and robot_effective_bound_coef must be >= 0, got "
                 f"{self.effective_bound_coef}, {self.robot_effective_bound_coef}"
             )
+        if not (self.team_progress >= 0 and self.robot_value("team_progress") >= 0):
+            raise ValueError(
+                "TrainArgs: team_progress and robot_team_progress must be >= 0, got "
+                f"{self.team_progress}, {self.robot_team_progress}"
+            )
         if not 0 <= self.team_progress_from < 1:
             raise ValueError(f"TrainArgs.team_progress_from must be in [0, 1), got {self.team_progress_from}")
         if not self.safety_tolerance >= 0:
@@ -326,9 +335,11 @@ def curriculum_stages(spec: str, final: str) -> list[tuple[str, float]]:
     return [*stages, (final, 1.0)]
 
 
-def team_credit(reward: torch.Tensor, progress: torch.Tensor, acted: torch.Tensor, coef: float) -> torch.Tensor:
-    """(B, N) rewards plus ``coef`` times the mean progress term over the agents that acted in each
-    scene (added to the agents that acted)."""
+def team_credit(
+    reward: torch.Tensor, progress: torch.Tensor, acted: torch.Tensor, coef: float | torch.Tensor
+) -> torch.Tensor:
+    """(B, N) rewards plus ``coef`` (a number, or (N,) per slot) times the mean progress term over the
+    agents that acted in each scene (added to the agents that acted)."""
     n = acted.sum(-1, keepdim=True).clamp_min(1)
     mean = torch.where(acted, progress, 0.0).sum(-1, keepdim=True) / n
     return torch.where(acted, reward + coef * mean, reward)
@@ -602,10 +613,15 @@ class Trainer:
         self.stage = max(self.stage, due)
         return self.stages[self.stage][0]
 
-    def team_coef(self) -> float:
-        """``team_progress`` at the current point of the budget (0 before ``team_progress_from``)."""
-        started = self.agent_steps >= self.args.team_progress_from * self.args.steps
-        return self.args.team_progress if started else 0.0
+    def team_coef(self) -> torch.Tensor | None:
+        """(N,) ``team_progress`` per slot's class at the current point of the budget; None while it is
+        off (all zero, or before ``team_progress_from``)."""
+        a = self.args
+        if a.team_progress == 0 and a.robot_value("team_progress") == 0:
+            return None
+        if self.agent_steps < a.team_progress_from * a.steps:
+            return None
+        return torch.where(self.env.is_vehicle, a.team_progress, a.robot_value("team_progress"))
 
     def _scenario(self):
         s = generate(self.density_now(), self.args.seed * 1_000_003 + self.next_scenario)
@@ -684,8 +700,9 @@ class Trainer:
                 )
                 cost = torch.where(self.env.is_vehicle, torch.maximum(cost, road), cost)
             reward = res.reward
-            if self.team_coef():
-                reward = team_credit(reward, res.terms["progress"], acted, self.team_coef())
+            team = self.team_coef()
+            if team is not None:
+                reward = team_credit(reward, res.terms["progress"], acted, team)
             self.ep_return += torch.where(acted, reward, 0.0)
             next_obs = res.obs
             valid_next = self.env.state.active.clone()

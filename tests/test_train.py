@@ -187,6 +187,8 @@ def test_team_credit_adds_the_mean_progress_of_the_agents_that_acted():
     acted = torch.tensor([[True, True, False]])
     out = team_credit(reward, progress, acted, 2.0)
     assert torch.allclose(out, torch.tensor([[1.4, 2.4, 3.0]]))
+    per_slot = team_credit(reward, progress, acted, torch.tensor([0.0, 2.0, 2.0]))
+    assert torch.allclose(per_slot, torch.tensor([[1.0, 2.4, 3.0]]))
 
 
 def test_team_credit_starts_at_its_share_of_the_budget():
@@ -201,11 +203,19 @@ def test_team_credit_starts_at_its_share_of_the_budget():
     tr, team_before, team_after = rewards(team_progress=1.0, team_progress_from=0.5)
     assert torch.equal(team_before, off_before)
     assert not torch.allclose(team_after, off_after)
-    assert tr.team_coef() == 1.0
+    assert torch.equal(tr.team_coef(), torch.ones(tr.env.n_slots))
     tr.agent_steps = 4_999
-    assert tr.team_coef() == 0.0
+    assert tr.team_coef() is None
     with pytest.raises(ValueError, match="team_progress_from"):
         TrainArgs(team_progress_from=1.0)
+
+
+def test_robots_alone_can_share_the_scenes_progress():
+    tr = Trainer(TrainArgs(variant="vanilla", num_envs=2, team_progress=0.0, robot_team_progress=1.5))
+    assert torch.equal(tr.team_coef(), torch.where(tr.env.is_vehicle, 0.0, 1.5))
+    assert Trainer(TrainArgs(variant="vanilla", num_envs=2)).team_coef() is None
+    with pytest.raises(ValueError, match="robot_team_progress"):
+        TrainArgs(robot_team_progress=-1.0)
 
 
 def test_curriculum_draws_lighter_traffic_first_then_the_training_density():
