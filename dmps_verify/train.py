@@ -154,6 +154,8 @@ class TrainArgs:
     """The robots' ``team_progress`` (None: the same). With ``team_progress=0`` only the robots share the
     scene's progress, and a vehicle's reward stays its own (team credit on both classes let vehicles of
     some seeds learn to stand, docs/RESULTS.md)."""
+    team_progress_centred: bool = False
+    """Centre the team credit over the batch's scenes at each step (``team_credit``)."""
     team_progress_from: float = 0.0
     """Share of the budget after which ``team_progress`` applies (0: from the start). With
     ``curriculum=light:0.4``, 0.4 starts it with the dense traffic, after the vehicles have learnt to drive
@@ -336,12 +338,24 @@ def curriculum_stages(spec: str, final: str) -> list[tuple[str, float]]:
 
 
 def team_credit(
-    reward: torch.Tensor, progress: torch.Tensor, acted: torch.Tensor, coef: float | torch.Tensor
+    reward: torch.Tensor,
+    progress: torch.Tensor,
+    acted: torch.Tensor,
+    coef: float | torch.Tensor,
+    centred: bool = False,
 ) -> torch.Tensor:
     """(B, N) rewards plus ``coef`` (a number, or (N,) per slot) times the mean progress term over the
-    agents that acted in each scene (added to the agents that acted)."""
-    n = acted.sum(-1, keepdim=True).clamp_min(1)
-    mean = torch.where(acted, progress, 0.0).sum(-1, keepdim=True) / n
+    agents that acted in each scene (added to the agents that acted).
+
+    ``centred``: minus that mean's average over the B scenes that have an agent acting, so that the
+    credit rewards a scene for more progress than the batch's and, on average, adds nothing per step.
+    Uncentred, it adds about the mean progress per step to every agent, which offsets the time penalty
+    (``RewardConfig.time_per_step``) and pays an agent for standing while others move."""
+    n = acted.sum(-1, keepdim=True)
+    mean = torch.where(acted, progress, 0.0).sum(-1, keepdim=True) / n.clamp_min(1)
+    if centred:
+        live = n > 0
+        mean = mean - torch.where(live, mean, 0.0).sum() / live.sum().clamp_min(1)
     return torch.where(acted, reward + coef * mean, reward)
 
 
@@ -702,7 +716,7 @@ class Trainer:
             reward = res.reward
             team = self.team_coef()
             if team is not None:
-                reward = team_credit(reward, res.terms["progress"], acted, team)
+                reward = team_credit(reward, res.terms["progress"], acted, team, self.args.team_progress_centred)
             self.ep_return += torch.where(acted, reward, 0.0)
             next_obs = res.obs
             valid_next = self.env.state.active.clone()

@@ -189,6 +189,10 @@ def test_team_credit_adds_the_mean_progress_of_the_agents_that_acted():
     assert torch.allclose(out, torch.tensor([[1.4, 2.4, 3.0]]))
     per_slot = team_credit(reward, progress, acted, torch.tensor([0.0, 2.0, 2.0]))
     assert torch.allclose(per_slot, torch.tensor([[1.0, 2.4, 3.0]]))
+    two = torch.tensor([[0.3, 0.1, 9.0], [0.5, 0.0, 0.0], [7.0, 7.0, 7.0]])
+    seen = torch.tensor([[True, True, False], [True, False, False], [False, False, False]])
+    centred = team_credit(torch.zeros(3, 3), two, seen, 1.0, centred=True)
+    assert torch.allclose(centred, torch.tensor([[-0.15, -0.15, 0.0], [0.15, 0.0, 0.0], [0.0, 0.0, 0.0]]))
 
 
 def test_team_credit_starts_at_its_share_of_the_budget():
