@@ -149,17 +149,17 @@ class TrainArgs:
     team_progress: float = 0.0
     """Each agent's training reward also gets this times the mean progress term of the agents that
     acted in its scene (``team_credit``), so a robot that leaves a vehicle a gap shares its
-    progress. 0: off (the shipped models)."""
+    progress. 0: off (the shipped models). Uncentred it adds about 0.02 per step in dense traffic at 1.0, twice
+    the time penalty, so some seeds' vehicles learn to stand (docs/RESULTS.md, eighteenth session)."""
     robot_team_progress: float | None = None
     """The robots' ``team_progress`` (None: the same). With ``team_progress=0`` only the robots share the
-    scene's progress, and a vehicle's reward stays its own (team credit on both classes let vehicles of
-    some seeds learn to stand, docs/RESULTS.md)."""
+    scene's progress and a vehicle's reward stays its own (tried: more vehicle-robot collisions, docs/RESULTS.md)."""
     team_progress_centred: bool = False
-    """Centre the team credit over the batch's scenes at each step (``team_credit``)."""
+    """Centre the team credit over the batch's scenes at each step (``team_credit``), so that it does not
+    offset the time penalty."""
     team_progress_from: float = 0.0
-    """Share of the budget after which ``team_progress`` applies (0: from the start). With
-    ``curriculum=light:0.4``, 0.4 starts it with the dense traffic, after the vehicles have learnt to drive
-    on their own credit."""
+    """Share of the budget after which ``team_progress`` applies (0: from the start). (Tried at 0.4, the start
+    of the dense phase of ``curriculum=light:0.4``: the training success collapsed at the switch.)"""
     safety_samples: int = 1024
     """Samples of each minibatch the predicted-cost term is evaluated on."""
     dmps_columns: int = 384
