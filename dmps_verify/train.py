@@ -157,6 +157,8 @@ class TrainArgs:
     team_progress_centred: bool = False
     """Centre the team credit over the batch's scenes at each step (``team_credit``), so that it does not
     offset the time penalty."""
+    team_progress_moving: bool = False
+    """Only agents that make progress in the step get the team credit (``team_credit``)."""
     team_progress_from: float = 0.0
     """Share of the budget after which ``team_progress`` applies (0: from the start). (Tried at 0.4, the start
     of the dense phase of ``curriculum=light:0.4``: the training success collapsed at the switch.)"""
@@ -343,6 +345,7 @@ def team_credit(
     acted: torch.Tensor,
     coef: float | torch.Tensor,
     centred: bool = False,
+    moving_only: bool = False,
 ) -> torch.Tensor:
     """(B, N) rewards plus ``coef`` (a number, or (N,) per slot) times the mean progress term over the
     agents that acted in each scene (added to the agents that acted).
@@ -350,13 +353,17 @@ def team_credit(
     ``centred``: minus that mean's average over the B scenes that have an agent acting, so that the
     credit rewards a scene for more progress than the batch's and, on average, adds nothing per step.
     Uncentred, it adds about the mean progress per step to every agent, which offsets the time penalty
-    (``RewardConfig.time_per_step``) and pays an agent for standing while others move."""
+    (``RewardConfig.time_per_step``) and pays an agent for standing while others move.
+
+    ``moving_only``: only agents whose own progress term is positive in the step get the credit, so a
+    standing agent is not paid for others' progress, while a slow one still is."""
     n = acted.sum(-1, keepdim=True)
     mean = torch.where(acted, progress, 0.0).sum(-1, keepdim=True) / n.clamp_min(1)
     if centred:
         live = n > 0
         mean = mean - torch.where(live, mean, 0.0).sum() / live.sum().clamp_min(1)
-    return torch.where(acted, reward + coef * mean, reward)
+    gets = acted & (progress > 0) if moving_only else acted
+    return torch.where(gets, reward + coef * mean, reward)
 
 
 class Agents(nn.Module):
@@ -716,7 +723,10 @@ class Trainer:
             reward = res.reward
             team = self.team_coef()
             if team is not None:
-                reward = team_credit(reward, res.terms["progress"], acted, team, self.args.team_progress_centred)
+                a = self.args
+                reward = team_credit(
+                    reward, res.terms["progress"], acted, team, a.team_progress_centred, a.team_progress_moving
+                )
             self.ep_return += torch.where(acted, reward, 0.0)
             next_obs = res.obs
             valid_next = self.env.state.active.clone()

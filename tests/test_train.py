@@ -193,6 +193,9 @@ def test_team_credit_adds_the_mean_progress_of_the_agents_that_acted():
     seen = torch.tensor([[True, True, False], [True, False, False], [False, False, False]])
     centred = team_credit(torch.zeros(3, 3), two, seen, 1.0, centred=True)
     assert torch.allclose(centred, torch.tensor([[-0.15, -0.15, 0.0], [0.15, 0.0, 0.0], [0.0, 0.0, 0.0]]))
+    standing = torch.tensor([[0.3, 0.0, 9.0]])
+    moving = team_credit(reward, standing, acted, 2.0, moving_only=True)
+    assert torch.allclose(moving, torch.tensor([[1.3, 2.0, 3.0]]))
 
 
 def test_team_credit_starts_at_its_share_of_the_budget():
