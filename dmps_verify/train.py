@@ -613,6 +613,9 @@ class Trainer:
         used = (self.high > self.low).float()  # (N, 2) used components
         self.mask = step_mask(used, self.env.is_vehicle, args.vehicle_steer_step, args.robot_step)
         self.gamma = torch.where(self.env.is_vehicle, args.gamma, args.robot_value("gamma"))  # (N,) per class
+        team = torch.where(self.env.is_vehicle, args.team_progress, args.robot_value("team_progress"))
+        self.team = team if bool(team.any()) else None
+        """(N,) ``team_progress`` per slot's class; None when team credit is off."""
         self.speed_max = slot_speed_max(self.cfg, self.env.is_vehicle)
         self.iteration = 0
         self.agent_steps = 0
@@ -637,12 +640,8 @@ class Trainer:
     def team_coef(self) -> torch.Tensor | None:
         """(N,) ``team_progress`` per slot's class at the current point of the budget; None while it is
         off (all zero, or before ``team_progress_from``)."""
-        a = self.args
-        if a.team_progress == 0 and a.robot_value("team_progress") == 0:
-            return None
-        if self.agent_steps < a.team_progress_from * a.steps:
-            return None
-        return torch.where(self.env.is_vehicle, a.team_progress, a.robot_value("team_progress"))
+        started = self.agent_steps >= self.args.team_progress_from * self.args.steps
+        return self.team if started else None
 
     def _scenario(self):
         s = generate(self.density_now(), self.args.seed * 1_000_003 + self.next_scenario)

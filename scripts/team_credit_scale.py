@@ -12,6 +12,7 @@ from diag_args import checkpoint_parser
 
 from dmps_verify.policies import load_policy
 from dmps_verify.simulate import scenarios_for
+from dmps_verify.train import team_credit
 from sim.env import IntersectionEnv
 
 opt = checkpoint_parser(__doc__).parse_args()
@@ -24,9 +25,8 @@ with torch.no_grad():
     while not bool(env.done().all()):
         res = env.step(pol(env.batch, env.state, obs))
         obs = res.obs
-        n = res.acted.sum(-1).clamp_min(1)
-        mean = torch.where(res.acted, res.terms["progress"], 0.0).sum(-1) / n  # (B,) the scene's mean
-        credit += float((mean[:, None] * res.acted).sum())
+        progress = res.terms["progress"]
+        credit += float(team_credit(torch.zeros_like(progress), progress, res.acted, 1.0).sum())
         steps += int(res.acted.sum())
 print(
     f"{opt.folder} {opt.density} ({opt.episodes} episodes from seed {opt.seed0}): team credit at coefficient 1 "
