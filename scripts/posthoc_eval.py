@@ -1,0 +1,65 @@
+"""Validation figures of a shipped DMPS checkpoint with a refitted safety model for one class only.
+
+    .venv/bin/python scripts/posthoc_eval.py CHECKPOINT_DIR REFIT_DIR DENSITY EPISODES [--seed0 S]
+        [--refit-for robots|vehicles|both]
+
+REFIT_DIR is ``critic_posthoc.py``'s output for CHECKPOINT_DIR: the same actor, the DMPS model fitted again on
+held-action targets. Each agent's correction depends only on its own observation and the model, so running the
+policy once with each model and taking one class's actions from each is the same as a per-class model. Prints
+the figures of ``eval_by_class.py``. A diagnostic for docs/RESULTS.md.
+"""
+
+import copy
+
+import torch
+from diag_args import checkpoint_parser
+
+from dmps_verify.policies import load_policy
+from dmps_verify.simulate import run_episodes, scenarios_for
+
+parser = checkpoint_parser(__doc__)
+parser.add_argument("refit")
+parser.add_argument("--refit-for", choices=("robots", "vehicles", "both"), default="robots")
+opt = parser.parse_args()
+pol = load_policy(opt.folder)
+refit = load_policy(opt.refit)
+for (k, a), (_, b) in zip(pol.agents.state_dict().items(), refit.agents.state_dict().items(), strict=True):
+    if not k.startswith("dmps."):
+        assert torch.equal(a, b), f"{opt.refit} is not a refit of {opt.folder}: {k} differs"
+
+
+def with_model(policy, model):
+    other = copy.copy(policy)
+    other.agents = copy.copy(policy.agents)
+    other.agents._modules = dict(policy.agents._modules)
+    other.agents.dmps = model
+    return other
+
+
+refit_pol = with_model(pol, refit.agents.dmps)
+
+
+def hybrid(batch, state, obs):
+    a = pol(batch, state, obs)
+    b = refit_pol(batch, state, obs)
+    take_refit = {"robots": ~batch.is_vehicle, "vehicles": batch.is_vehicle, "both": torch.ones_like(batch.is_vehicle)}
+    return torch.where(take_refit[opt.refit_for][None, :, None], b, a)
+
+
+res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), hybrid, pol.cfg)
+o, m = res.outcomes, res.metrics
+rate = {k: m[f"{k}_collision_rate"]["value"] for k in ("vr", "vv", "rr")}
+print(
+    f"{opt.folder} + {opt.refit} for {opt.refit_for} {opt.density} (seeds from {opt.seed0}): collisions "
+    f"{m['collision_rate']['value']:.1f}% (vr {rate['vr']:.1f} vv {rate['vv']:.1f} rr {rate['rr']:.1f}), "
+    f"success {m['success_rate']['value']:.1f}%, delay {m['avg_delay_s']['value']:.2f} s"
+)
+for name, mask in (("vehicles", o.is_vehicle & o.spawned), ("robots", ~o.is_vehicle & o.spawned)):
+    total = max(int(mask.sum()), 1)
+    share = {
+        "finish": (o.finished & mask).sum(),
+        "collide": (o.collided & mask).sum(),
+        "time out": (mask & ~o.finished & ~o.collided & ~o.offroad).sum(),
+        "off road": (o.offroad & mask).sum(),
+    }
+    print(f"  {name} ({total} spawned): " + ", ".join(f"{k} {100 * int(v) / total:.1f}%" for k, v in share.items()))
