@@ -43,3 +43,25 @@ def override_alpha(policy, alpha: float | None) -> None:
 
     if alpha is not None:
         policy.agents.dmps.cfg = dataclasses.replace(policy.agents.dmps.cfg, alpha=alpha)
+
+
+def report_by_class(label: str, res) -> None:
+    """Prints ``label``, the collision rates by pair (vr / vv / rr), success and delay of a ``run_episodes``
+    result, then each class's shares that finish, collide, time out and leave the road."""
+    o, m = res.outcomes, res.metrics
+    rate = {k: m[f"{k}_collision_rate"]["value"] for k in ("vr", "vv", "rr")}
+    print(
+        f"{label}: collisions {m['collision_rate']['value']:.1f}% "
+        f"(vr {rate['vr']:.1f} vv {rate['vv']:.1f} rr {rate['rr']:.1f}), success {m['success_rate']['value']:.1f}%, "
+        f"delay {m['avg_delay_s']['value']:.2f} s"
+    )
+    for name, mask in (("vehicles", o.is_vehicle & o.spawned), ("robots", ~o.is_vehicle & o.spawned)):
+        total = max(int(mask.sum()), 1)
+        share = {
+            "finish": (o.finished & mask).sum(),
+            "collide": (o.collided & mask).sum(),
+            "time out": (mask & ~o.finished & ~o.collided & ~o.offroad).sum(),
+            "off road": (o.offroad & mask).sum(),
+        }
+        parts = ", ".join(f"{k} {100 * v / total:.1f}%" for k, v in share.items())
+        print(f"  {name} ({int(mask.sum())} spawned): {parts}")

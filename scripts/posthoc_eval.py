@@ -12,7 +12,7 @@ the figures of ``eval_by_class.py``. A diagnostic for docs/RESULTS.md.
 import copy
 
 import torch
-from diag_args import checkpoint_parser
+from diag_args import checkpoint_parser, report_by_class
 
 from dmps_verify.policies import load_policy
 from dmps_verify.simulate import run_episodes, scenarios_for
@@ -42,24 +42,9 @@ refit_pol = with_model(pol, refit.agents.dmps)
 def hybrid(batch, state, obs):
     a = pol(batch, state, obs)
     b = refit_pol(batch, state, obs)
-    take_refit = {"robots": ~batch.is_vehicle, "vehicles": batch.is_vehicle, "both": torch.ones_like(batch.is_vehicle)}
-    return torch.where(take_refit[opt.refit_for][None, :, None], b, a)
+    take_refit = {"robots": ~batch.is_vehicle, "vehicles": batch.is_vehicle}.get(opt.refit_for)
+    return b if take_refit is None else torch.where(take_refit[None, :, None], b, a)
 
 
 res = run_episodes(scenarios_for(opt.density, opt.episodes, opt.seed0), hybrid, pol.cfg)
-o, m = res.outcomes, res.metrics
-rate = {k: m[f"{k}_collision_rate"]["value"] for k in ("vr", "vv", "rr")}
-print(
-    f"{opt.folder} + {opt.refit} for {opt.refit_for} {opt.density} (seeds from {opt.seed0}): collisions "
-    f"{m['collision_rate']['value']:.1f}% (vr {rate['vr']:.1f} vv {rate['vv']:.1f} rr {rate['rr']:.1f}), "
-    f"success {m['success_rate']['value']:.1f}%, delay {m['avg_delay_s']['value']:.2f} s"
-)
-for name, mask in (("vehicles", o.is_vehicle & o.spawned), ("robots", ~o.is_vehicle & o.spawned)):
-    total = max(int(mask.sum()), 1)
-    share = {
-        "finish": (o.finished & mask).sum(),
-        "collide": (o.collided & mask).sum(),
-        "time out": (mask & ~o.finished & ~o.collided & ~o.offroad).sum(),
-        "off road": (o.offroad & mask).sum(),
-    }
-    print(f"  {name} ({total} spawned): " + ", ".join(f"{k} {100 * int(v) / total:.1f}%" for k, v in share.items()))
+report_by_class(f"{opt.folder} + {opt.refit} for {opt.refit_for} {opt.density} (seeds from {opt.seed0})", res)
