@@ -22,10 +22,10 @@ import copy
 import dataclasses
 
 import torch
+from held_fit import collect_held_set, fit_held, held_cost_correlations
 
 from controllers.dmps import DMPSModel, held_action_loss
 from dmps_verify.policies import load_policy
-from dmps_verify.train import Trainer
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("folder")
@@ -35,22 +35,9 @@ parser.add_argument("--widths", default="64,256")
 opt = parser.parse_args()
 
 pol = load_policy(opt.folder)
-args = dataclasses.replace(pol.args, curriculum="", num_envs=16, seed=pol.args.seed + 7919, compile=False)
-trainer = Trainer(args)
-trainer.agents.load_state_dict(pol.agents.state_dict())
-trainer.reset_all()
-parts = []
-with torch.no_grad():
-    for r in range(opt.rollouts):
-        roll = trainer.rollout()
-        if r >= 2:  # the first rollouts start every scene empty
-            held = trainer.held_targets(roll)
-            if held is not None:
-                parts.append(held)
-obs, held, target, valid = (torch.cat([p[j] for p in parts]) for j in range(4))
+_, data, fit_idx, val_idx = collect_held_set(pol, opt.rollouts, num_envs=16)
+obs, held, target, valid = data
 n = len(obs)
-perm = torch.randperm(n, generator=torch.Generator().manual_seed(0))
-fit_idx, val_idx = perm[: int(0.8 * n)], perm[int(0.8 * n) :]
 print(
     f"{opt.folder}: {n} held-action states x {held.shape[1]} actions x H {target.shape[-1]}, target mean "
     f"{float(target[valid].mean()):.3f}, share > 0 {100 * float((target[valid] > 0).float().mean()):.0f}%"
@@ -59,28 +46,16 @@ print(
 
 def losses(model: DMPSModel, idx: torch.Tensor) -> tuple[float, float, float]:
     """(plain, contrast, correlation of the learned and true differences between held actions)."""
+    part = tuple(x[idx] for x in data)
     with torch.no_grad():
-        plain = float(held_action_loss(model, obs[idx], held[idx], target[idx], valid[idx], contrast_weight=0.0))
-        both = float(held_action_loss(model, obs[idx], held[idx], target[idx], valid[idx], contrast_weight=1.0))
-        pred_c = model.trajectory_cost(obs[idx][:, None].expand(-1, held.shape[1], -1), held[idx])  # (S, K)
-        true_c = torch.where(valid[idx], target[idx], 0.0).amax(-1)
-        d_pred = (pred_c - pred_c.mean(1, keepdim=True)).flatten()
-        d_true = (true_c - true_c.mean(1, keepdim=True)).flatten()
-        corr = float(torch.corrcoef(torch.stack((d_pred, d_true)))[0, 1])
-    return plain, both - plain, corr
+        plain = float(held_action_loss(model, *part, contrast_weight=0.0))
+        both = float(held_action_loss(model, *part, contrast_weight=1.0))
+    return plain, both - plain, held_cost_correlations(model, data, idx)[0]
 
 
 def fit(name: str, model: DMPSModel) -> None:
     before = losses(model, fit_idx), losses(model, val_idx)
-    optim = torch.optim.Adam(model.parameters(), lr=1e-3)
-    gen = torch.Generator().manual_seed(1)
-    for _ in range(opt.steps):
-        mb = fit_idx[torch.randint(len(fit_idx), (512,), generator=gen)]
-        loss = held_action_loss(model, obs[mb], held[mb], target[mb], valid[mb])
-        optim.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        optim.step()
+    fit_held(model, data, fit_idx, opt.steps)
     after = losses(model, fit_idx), losses(model, val_idx)
     for label, (f, v) in (("start", before), (f"after {opt.steps} steps", after)):
         print(

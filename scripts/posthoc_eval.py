@@ -9,8 +9,6 @@ policy once with each model and taking one class's actions from each is the same
 the figures of ``eval_by_class.py``. A diagnostic for docs/RESULTS.md.
 """
 
-import copy
-
 import torch
 from diag_args import checkpoint_parser, report_by_class
 
@@ -28,20 +26,9 @@ for (k, a), (_, b) in zip(pol.agents.state_dict().items(), refit.agents.state_di
         assert torch.equal(a, b), f"{opt.refit} is not a refit of {opt.folder}: {k} differs"
 
 
-def with_model(policy, model):
-    other = copy.copy(policy)
-    other.agents = copy.copy(policy.agents)
-    other.agents._modules = dict(policy.agents._modules)
-    other.agents.dmps = model
-    return other
-
-
-refit_pol = with_model(pol, refit.agents.dmps)
-
-
 def hybrid(batch, state, obs):
     a = pol(batch, state, obs)
-    b = refit_pol(batch, state, obs)
+    b = refit(batch, state, obs)  # the same actor (checked above) with the refitted model
     take_refit = {"robots": ~batch.is_vehicle, "vehicles": batch.is_vehicle}.get(opt.refit_for)
     return b if take_refit is None else torch.where(take_refit[None, :, None], b, a)
 
