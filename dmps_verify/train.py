@@ -120,6 +120,9 @@ class TrainArgs:
     ``approach``: the nearest over the next 3 s at constant velocities, which halved DMPS-MAPPO's
     collisions on seed 0, docs/RESULTS.md). Checkpoints written before it existed load with
     ``distance``."""
+    crossing: bool = False
+    """``SimConfig.crossing_features``: where each listed agent's heading line crosses the ego's, and who
+    gets there first (a cue for which of two agents of one shared policy yields)."""
     clock: bool = False
     """``SimConfig.clock_feature``: the time left in the episode as the observation's last entry."""
     timeout_penalty: float = 0.0
@@ -242,6 +245,7 @@ class TrainArgs:
                 object_ranking=self.object_ranking,
                 safety_cost="closing" if self.held_cost == "closing" else "separation",
                 clock_feature=self.clock,
+                crossing_features=self.crossing,
             ),
         )
         return replace(cfg, reward=replace(cfg.reward, timeout=self.timeout_penalty))

@@ -146,6 +146,11 @@ class SimConfig:
     """Append the encounter features of ``sim.spaces.ENCOUNTER_FEATURES`` to each object of the list
     (near-field closeness, time to and clearance at the closest approach under constant velocity).
     Off, the object list is the 9 raw features of the first checkpoints (docs/RESULTS.md)."""
+    crossing_features: bool = False
+    """Append the crossing features of ``sim.spaces.CROSSING_FEATURES`` to each object of the list: where
+    the two agents' heading lines cross ahead of both, and which of them gets there first at its present
+    speed. The encounter features are the same for both agents of a pair, so two agents of one shared
+    policy that meet symmetrically have no cue for which should yield. Off: every shipped checkpoint."""
     clock_feature: bool = False
     """Append the time left in the episode, (limit - t) / limit in [0, 1], as the last entry of every
     agent's observation (``sim.spaces.CLOCK_FEATURE``). Off, an agent cannot tell how close the limit

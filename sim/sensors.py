@@ -175,12 +175,58 @@ def encounter_features(
     ]
 
 
+CROSSING_MIN_SIN = 0.25
+"""Heading lines closer to parallel than this (|sin| of the angle between them, about 14 degrees) are
+taken not to cross: followers, oncoming traffic and agents side by side."""
+CROSSING_MIN_SPEED_MPS = 0.5
+"""Speed floor of the crossing times, m/s: a standing agent is timed as if it crept at this speed."""
+
+
+def crossing_features(
+    rel_m: torch.Tensor,
+    ego_heading_rad: torch.Tensor,
+    other_heading_rad: torch.Tensor,
+    ego_speed_mps: torch.Tensor,
+    other_speed_mps: torch.Tensor,
+    range_m: float,
+) -> list[torch.Tensor]:
+    """Where the two heading lines cross, and who gets there first at the present speeds.
+
+    The ego is at 0 heading along u, the other at ``rel`` heading along w. The lines cross where
+    u d_ego = rel + w d_other, so d_ego = (rel x w) / (u x w) and d_other = (rel x u) / (u x w).
+
+    Args:
+        rel_m: (..., 2) the other's position relative to the ego (world frame).
+        ego_heading_rad, other_heading_rad, ego_speed_mps, other_speed_mps: (...) broadcastable.
+        range_m: crossing points farther than this from either agent do not count.
+
+    Returns:
+        [crosses, lead, d_ego / range] as in ``sim.spaces.CROSSING_FEATURES``; lead is
+        (t_other - t_ego) / ``TCPA_HORIZON_S`` clipped to [-1, 1].
+    """
+    ux, uy = torch.cos(ego_heading_rad), torch.sin(ego_heading_rad)
+    wx, wy = torch.cos(other_heading_rad), torch.sin(other_heading_rad)
+    cross = ux * wy - uy * wx
+    safe = torch.where(cross.abs() > CROSSING_MIN_SIN, cross, torch.ones_like(cross))
+    d_ego = (rel_m[..., 0] * wy - rel_m[..., 1] * wx) / safe
+    d_other = (rel_m[..., 0] * uy - rel_m[..., 1] * ux) / safe
+    crosses = (
+        (cross.abs() > CROSSING_MIN_SIN) & (d_ego >= 0) & (d_other >= 0) & (d_ego <= range_m) & (d_other <= range_m)
+    )
+    t_ego = d_ego / ego_speed_mps.clamp_min(CROSSING_MIN_SPEED_MPS)
+    t_other = d_other / other_speed_mps.clamp_min(CROSSING_MIN_SPEED_MPS)
+    lead = ((t_other - t_ego) / TCPA_HORIZON_S).clamp(-1.0, 1.0)
+    zero = torch.zeros_like(lead)
+    return [crosses.to(lead.dtype), torch.where(crosses, lead, zero), torch.where(crosses, d_ego / range_m, zero)]
+
+
 def object_list(state, batch, cfg: SimConfig) -> torch.Tensor:
     """(B, N, k, F) the k nearest active agents within range (``cfg.object_ranking``), in the ego frame.
 
     Features as in ``sim.spaces.object_features(cfg)``: valid flag, relative position / range,
     relative velocity / 14 m/s, relative heading (cos, sin), class, signed gap / range, then (with
-    ``cfg.encounter_features``) the encounter features of ``encounter_features``.
+    ``cfg.encounter_features``) the encounter features of ``encounter_features``, then (with
+    ``cfg.crossing_features``) those of ``crossing_features``.
     """
     b, n = state.speed_mps.shape
     k = min(cfg.k_nearest, n - 1)
@@ -222,6 +268,15 @@ def object_list(state, batch, cfg: SimConfig) -> torch.Tensor:
     if cfg.encounter_features:
         radius = batch.half_extent_m.norm(dim=-1)  # (N,) bounding-circle radii
         cols += encounter_features(rel, dv, gap, radius[None, :, None] + radius[idx])
+    if cfg.crossing_features:
+        cols += crossing_features(
+            rel,
+            state.heading_rad[..., None],
+            other_heading,
+            state.speed_mps[..., None],
+            gather(state.speed_mps),
+            cfg.object_range_m,
+        )
     feats = torch.stack(cols, dim=-1)
     feats = torch.where(valid[..., None], feats, 0.0)
     if k < cfg.k_nearest:

@@ -40,6 +40,12 @@ ENCOUNTER_FEATURES = ("closeness", "tcpa", "cpa_closeness")
 approach under constant velocities / 8 s (clipped to [0, 8] s; 0 when separating), and
 exp(-clearance / 2 m) at that point (clearance: centre distance less both bounding radii)."""
 
+CROSSING_FEATURES = ("crosses", "crossing_lead", "crossing_dist")
+"""Appended per object (after the encounter features) when ``SimConfig.crossing_features`` is on: 1 where
+the ego's and the other's heading lines cross ahead of both within the object range and at more than
+``sim.sensors.CROSSING_MIN_SIN`` of an angle, else 0 (and the other two 0); the other's time to that point
+less the ego's (each distance over the speed, at least ``sim.sensors.CROSSING_MIN_SPEED_MPS``) / 8 s,
+clipped to [-1, 1], positive when the ego gets there first; and the ego's distance to it / range."""
 
 CLOCK_FEATURE = "time_left"
 """Appended last when ``SimConfig.clock_feature`` is on: (episode limit - t) / episode limit."""
@@ -47,7 +53,11 @@ CLOCK_FEATURE = "time_left"
 
 def object_features(cfg: SimConfig) -> tuple[str, ...]:
     """The per-object feature names of the observation under ``cfg``."""
-    return OBJECT_FEATURES + (ENCOUNTER_FEATURES if cfg.encounter_features else ())
+    return (
+        OBJECT_FEATURES
+        + (ENCOUNTER_FEATURES if cfg.encounter_features else ())
+        + (CROSSING_FEATURES if cfg.crossing_features else ())
+    )
 
 
 @dataclass(frozen=True)

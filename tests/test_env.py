@@ -10,6 +10,7 @@ from sim.config import SimConfig
 from sim.env import IntersectionEnv
 from sim.scenario import AgentSpec, Scenario, generate
 from sim.sensors import lidar_scan
+from sim.spaces import PROPRIO_FEATURES
 from sim.state import ACTIVE, WAITING
 
 D = torch.float64
@@ -137,6 +138,50 @@ def test_encounter_features_by_hand():
     # Overlapping footprints: closeness saturates at 1.
     close, _, _ = encounter_features(rel, dv, torch.tensor([-0.2], dtype=D), torch.tensor([0.5], dtype=D))
     assert float(close[0]) == 1.0
+
+
+def test_crossing_features_by_hand():
+    """Who reaches the point where two heading lines cross first, seen from both agents: the lead is
+    antisymmetric, and followers, oncoming agents and crossings behind someone give nothing."""
+    from sim.sensors import TCPA_HORIZON_S, crossing_features
+
+    def feats(rel, h_ego, h_other, v_ego, v_other):
+        t = lambda x: torch.tensor([x], dtype=D)  # noqa: E731
+        return [
+            float(f[0])
+            for f in crossing_features(torch.tensor([rel], dtype=D), t(h_ego), t(h_other), t(v_ego), t(v_other), 30.0)
+        ]
+
+    # The ego heads east at 2 m/s; the other, 10 m east and 10 m south, heads north at 1 m/s. The lines
+    # cross at (10, 0), 10 m from each: the ego is there after 5 s, the other after 10 s.
+    east, north = 0.0, math.pi / 2
+    assert feats([10.0, -10.0], east, north, 2.0, 1.0) == pytest.approx([1.0, 5.0 / TCPA_HORIZON_S, 10.0 / 30.0])
+    assert feats([-10.0, 10.0], north, east, 1.0, 2.0) == pytest.approx([1.0, -5.0 / TCPA_HORIZON_S, 10.0 / 30.0])
+    # A standing agent is timed at the speed floor (0.5 m/s: 20 s), and the lead is clipped.
+    assert feats([10.0, -10.0], east, north, 2.0, 0.0)[1] == 1.0
+    # A leader in the same lane, an oncoming agent, a crossing already behind the ego, one past the range.
+    assert feats([10.0, 0.0], east, east, 2.0, 1.0) == [0.0, 0.0, 0.0]
+    assert feats([10.0, 1.0], east, math.pi, 2.0, 1.0) == [0.0, 0.0, 0.0]
+    assert feats([-10.0, -10.0], east, north, 2.0, 1.0) == [0.0, 0.0, 0.0]
+    assert feats([40.0, -10.0], east, north, 2.0, 1.0) == [0.0, 0.0, 0.0]
+
+
+def test_crossing_features_extend_the_object_list_and_train_args_switch_them_on():
+    from dmps_verify.train import TrainArgs, variant_spec
+    from sim.spaces import CROSSING_FEATURES, object_features, obs_dim
+
+    cfg = TrainArgs(crossing=True).sim_config(variant_spec("dmps"))
+    assert cfg.crossing_features and object_features(cfg)[-3:] == CROSSING_FEATURES
+    plain = TrainArgs().sim_config(variant_spec("dmps"))
+    assert obs_dim(cfg) == obs_dim(plain) + cfg.k_nearest * len(CROSSING_FEATURES)
+    env = IntersectionEnv(cfg, dtype=D)
+    obs = env.reset([generate("dense", 1)])
+    for _ in range(30):
+        obs = env.step(scripted_action(env.batch, env.state, env.cfg)).obs
+    assert obs.shape[-1] == obs_dim(cfg)
+    objects = obs[..., len(PROPRIO_FEATURES) : len(PROPRIO_FEATURES) + cfg.k_nearest * len(object_features(cfg))]
+    crosses = objects.reshape(*obs.shape[:-1], cfg.k_nearest, -1)[..., -3]
+    assert set(crosses.unique().tolist()) == {0.0, 1.0}  # some listed pairs cross in a dense scene, some do not
 
 
 def test_episode_ends_and_freezes():
