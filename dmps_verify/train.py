@@ -488,6 +488,17 @@ def effective_accel_bounds(
     return 2.0 * (lo - accel_min) / span - 1.0, 2.0 * (hi - accel_min) / span - 1.0
 
 
+def new_episode_stats() -> dict:
+    """The counters of the episodes that end in one iteration: all agents, and per class (``v_``/``r_``)."""
+    return {
+        "agents": 0,
+        "collided": 0,
+        "finished": 0,
+        "return_sum": 0.0,
+        **{f"{c}_{k}": 0 for c in "vr" for k in ("agents", "finished")},
+    }
+
+
 def step_mask(used: torch.Tensor, is_vehicle: torch.Tensor, steer_step: float, robot_step: float) -> torch.Tensor:
     """The mask ``controllers.dmps.correct`` takes, (..., 2), scaled per component: ``correct`` multiplies
     dC/da by it, so the vehicles' steering steps ``steer_step`` times alpha and the robots' acceleration
@@ -628,7 +639,7 @@ class Trainer:
         self.held_replay: tuple[torch.Tensor, ...] | None = None
         """The held-action replay (``TrainArgs.held_buffer``): obs, held, target, valid."""
         self.wall_s = 0.0
-        self.episode_stats = {"agents": 0, "collided": 0, "finished": 0, "return_sum": 0.0}
+        self.episode_stats = new_episode_stats()
         self.episode_id = torch.zeros(args.num_envs, dtype=torch.long)
 
     # --- scenarios
@@ -843,6 +854,9 @@ class Trainer:
         s["collided"] += int((st.status[i] == 3).sum())
         s["finished"] += int((st.status[i] == 2).sum())
         s["return_sum"] += float(self.ep_return[i][spawned].sum())
+        for tag, part in (("v", slice(None, self.nv)), ("r", slice(self.nv, None))):
+            s[f"{tag}_agents"] += int(spawned[part].sum())
+            s[f"{tag}_finished"] += int((st.status[i, part] == 2).sum())
 
     # --- learning
     def gae(self, r: Rollout):
@@ -1159,11 +1173,14 @@ def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None
             "collision_rate": 100.0 * s["collided"] / n if s["agents"] else math.nan,
             "success_rate": 100.0 * s["finished"] / n if s["agents"] else math.nan,
             "mean_return": s["return_sum"] / n if s["agents"] else math.nan,
+            # per class, so that a class that stands while the other drives shows in the log
+            "v/success_rate": 100.0 * s["v_finished"] / s["v_agents"] if s["v_agents"] else math.nan,
+            "r/success_rate": 100.0 * s["r_finished"] / s["r_agents"] if s["r_agents"] else math.nan,
             "step_reward": float(torch.stack(roll.reward)[torch.stack(roll.acted)].mean()),
             **stats,
         }
         tr.history.append(row)
-        tr.episode_stats = {"agents": 0, "collided": 0, "finished": 0, "return_sum": 0.0}
+        tr.episode_stats = new_episode_stats()
         if writer is not None:
             for k, v in row.items():
                 if isinstance(v, (int, float)) and k != "iteration" and math.isfinite(v):

@@ -707,3 +707,33 @@ def test_a_policy_is_evaluated_with_the_step_per_component_it_trained_with(tmp_p
     torch.testing.assert_close(res.grad[0, ~iv, 0], 2.0 * plain.grad[0, ~iv, 0])
     torch.testing.assert_close(res.grad[0, iv, 0], plain.grad[0, iv, 0])
     assert plain.grad[0, ~iv, 0].abs().max() > 0 and plain.grad[0, iv, 1].abs().max() > 0
+
+
+def test_episode_log_counts_each_class_apart():
+    """A class that stands while the other drives shows in the per-class success of the history."""
+    from sim.state import ACTIVE, COLLIDED, FINISHED
+
+    tr = Trainer(TrainArgs(variant="vanilla", num_envs=2, rollout_len=4))
+    tr.reset_all()
+    st, nv = tr.env.state, tr.nv
+    spawned = tr.env.batch.present[0].clone()
+    st.spawn_step[0, spawned] = 0  # as if every agent of the scenario had entered
+    v_slots = spawned[:nv].nonzero().flatten()
+    r_slots = spawned[nv:].nonzero().flatten() + nv
+    assert len(v_slots) >= 2 and len(r_slots) >= 1
+    st.status[0, spawned] = FINISHED  # every robot and all vehicles but two finish
+    st.status[0, v_slots[0]] = ACTIVE  # timed out
+    st.status[0, v_slots[1]] = COLLIDED
+    tr._log_episode(0)
+    s = tr.episode_stats
+    assert (s["v_agents"], s["v_finished"]) == (len(v_slots), len(v_slots) - 2)
+    assert (s["r_agents"], s["r_finished"]) == (len(r_slots), len(r_slots))
+    assert s["agents"] == s["v_agents"] + s["r_agents"] and s["finished"] == s["v_finished"] + s["r_finished"]
+    assert s["collided"] == 1
+
+
+def test_history_rows_carry_the_per_class_success(tmp_path):
+    out = tmp_path / "run"
+    assert main(["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), *TINY]) == 0
+    row = json.loads((out / "final.json").read_text())["info"]["history"][-1]
+    assert {"v/success_rate", "r/success_rate"} <= set(row)
