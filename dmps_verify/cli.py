@@ -215,7 +215,8 @@ def cmd_train(args) -> int:
         def show(row):
             stats = (
                 f"reward/step {row['step_reward']:+.3f}  collision {row['collision_rate']:.1f}%"
-                f"  success {row['success_rate']:.1f}%"
+                f"  success {row['success_rate']:.1f}% (vehicles {row['v/success_rate']:.1f}%,"
+                f" robots {row['r/success_rate']:.1f}%)"
             )
             bar.update(task, completed=min(row["agent_steps"], args.steps), stats=stats)
 
