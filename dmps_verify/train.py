@@ -42,6 +42,7 @@ from sim.geometry import box_corners
 from sim.map import ROAD_EDGE_Y_M
 from sim.scenario import DENSITIES, generate
 from sim.spaces import PROPRIO_FEATURES, denormalize_action, normalize_action, slot_speed_max
+from sim.state import COLLIDED, FINISHED
 
 N_PROPRIO = len(PROPRIO_FEATURES)
 
@@ -489,13 +490,25 @@ def effective_accel_bounds(
 
 
 def new_episode_stats() -> dict:
-    """The counters of the episodes that end in one iteration: all agents, and per class (``v_``/``r_``)."""
+    """The counters of the episodes that end in one iteration; agents and finishers per class (``v_``/``r_``)."""
+    return {"collided": 0, "return_sum": 0.0, **{f"{c}_{k}": 0 for c in "vr" for k in ("agents", "finished")}}
+
+
+def episode_rates(s: dict) -> dict:
+    """The history row's episode figures from ``new_episode_stats``'s counters: NaN where no episode ended (for a
+    class: no agent of it was spawned), so that a class that stands while the other drives shows in the log."""
+    n, done = s["v_agents"] + s["r_agents"], s["v_finished"] + s["r_finished"]
+
+    def pct(k: int, m: int) -> float:
+        return 100.0 * k / m if m else math.nan
+
     return {
-        "agents": 0,
-        "collided": 0,
-        "finished": 0,
-        "return_sum": 0.0,
-        **{f"{c}_{k}": 0 for c in "vr" for k in ("agents", "finished")},
+        "episode_agents": n,
+        "collision_rate": pct(s["collided"], n),
+        "success_rate": pct(done, n),
+        "mean_return": s["return_sum"] / n if n else math.nan,
+        "v/success_rate": pct(s["v_finished"], s["v_agents"]),
+        "r/success_rate": pct(s["r_finished"], s["r_agents"]),
     }
 
 
@@ -850,13 +863,11 @@ class Trainer:
         present = self.env.batch.present[i]
         spawned = present & (st.spawn_step[i] >= 0)
         s = self.episode_stats
-        s["agents"] += int(spawned.sum())
-        s["collided"] += int((st.status[i] == 3).sum())
-        s["finished"] += int((st.status[i] == 2).sum())
+        s["collided"] += int((st.status[i] == COLLIDED).sum())
         s["return_sum"] += float(self.ep_return[i][spawned].sum())
         for tag, part in (("v", slice(None, self.nv)), ("r", slice(self.nv, None))):
             s[f"{tag}_agents"] += int(spawned[part].sum())
-            s[f"{tag}_finished"] += int((st.status[i, part] == 2).sum())
+            s[f"{tag}_finished"] += int((st.status[i, part] == FINISHED).sum())
 
     # --- learning
     def gae(self, r: Rollout):
@@ -1106,8 +1117,11 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         if "held_replay" in state:
             self.held_replay = tuple(state["held_replay"][k] for k in HELD_FIELDS)
-        for key in ("iteration", "agent_steps", "next_scenario", "wall_s", "history", "episode_stats"):
+        for key in ("iteration", "agent_steps", "next_scenario", "wall_s", "history"):
             setattr(self, key, info[key])
+        # Checkpoints from before the per-class counters hold the totals only: their other keys start at zero.
+        fresh = new_episode_stats()
+        self.episode_stats = fresh | {k: v for k, v in info["episode_stats"].items() if k in fresh}
         self.stage = info.get("stage", 0)  # checkpoints from before it: derived from the budget again
         changed = resume_mismatch(self.args, info["args"])
         if changed:
@@ -1162,20 +1176,12 @@ def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None
         stats = tr.update(roll)
         tr.iteration += 1
         tr.wall_s += time.perf_counter() - t0
-        s = tr.episode_stats
-        n = max(s["agents"], 1)
         row = {
             "iteration": tr.iteration,
             "agent_steps": tr.agent_steps,
             "wall_s": round(tr.wall_s, 2),
             "density": tr.density_now(),
-            "episode_agents": s["agents"],
-            "collision_rate": 100.0 * s["collided"] / n if s["agents"] else math.nan,
-            "success_rate": 100.0 * s["finished"] / n if s["agents"] else math.nan,
-            "mean_return": s["return_sum"] / n if s["agents"] else math.nan,
-            # per class, so that a class that stands while the other drives shows in the log
-            "v/success_rate": 100.0 * s["v_finished"] / s["v_agents"] if s["v_agents"] else math.nan,
-            "r/success_rate": 100.0 * s["r_finished"] / s["r_agents"] if s["r_agents"] else math.nan,
+            **episode_rates(tr.episode_stats),
             "step_reward": float(torch.stack(roll.reward)[torch.stack(roll.acted)].mean()),
             **stats,
         }

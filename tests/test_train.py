@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 
 import pytest
 import torch
@@ -10,7 +11,7 @@ from controllers.variants import VARIANTS
 from dmps_verify import checkpoint
 from dmps_verify.cli import main
 from dmps_verify.policies import load_policy
-from dmps_verify.train import TrainArgs, Trainer
+from dmps_verify.train import TrainArgs, Trainer, episode_rates, new_episode_stats
 
 TINY = ["--steps", "4800", "--num-envs", "4", "--rollout-len", "12", "--checkpoint-every", "1"]
 
@@ -728,12 +729,27 @@ def test_episode_log_counts_each_class_apart():
     s = tr.episode_stats
     assert (s["v_agents"], s["v_finished"]) == (len(v_slots), len(v_slots) - 2)
     assert (s["r_agents"], s["r_finished"]) == (len(r_slots), len(r_slots))
-    assert s["agents"] == s["v_agents"] + s["r_agents"] and s["finished"] == s["v_finished"] + s["r_finished"]
     assert s["collided"] == 1
+    rates = episode_rates(s)
+    n = len(v_slots) + len(r_slots)
+    assert rates["episode_agents"] == n
+    assert rates["success_rate"] == pytest.approx(100.0 * (n - 2) / n)
+    assert rates["collision_rate"] == pytest.approx(100.0 / n)
+    assert rates["v/success_rate"] == pytest.approx(100.0 * (len(v_slots) - 2) / len(v_slots))
+    assert rates["r/success_rate"] == 100.0
+    assert all(math.isnan(v) for k, v in episode_rates(new_episode_stats()).items() if k != "episode_agents")
 
 
-def test_history_rows_carry_the_per_class_success(tmp_path):
+def test_history_rows_carry_the_per_class_success_and_old_checkpoints_resume(tmp_path):
     out = tmp_path / "run"
     assert main(["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), *TINY]) == 0
     row = json.loads((out / "final.json").read_text())["info"]["history"][-1]
     assert {"v/success_rate", "r/success_rate"} <= set(row)
+    # A checkpoint written before the per-class counters (totals only) still resumes.
+    latest = out / "latest.json"
+    doc = json.loads(latest.read_text())
+    doc["info"]["episode_stats"] = {"agents": 0, "collided": 0, "finished": 0, "return_sum": 0.0}
+    latest.write_text(json.dumps(doc))
+    more = ["--steps", "7200", "--num-envs", "4", "--rollout-len", "12", "--checkpoint-every", "1"]
+    assert main(["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), "--resume", *more]) == 0
+    assert json.loads((out / "final.json").read_text())["info"]["iteration"] == 6
