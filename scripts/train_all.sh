@@ -9,7 +9,8 @@
 # The defaults are the settings of the shipped models (docs/RESULTS.md).
 #   STEPS (default 1.5e7 agent-steps), SEEDS (default "0 1 2"), VARIANTS (default all six),
 #   PARALLEL (default 2), NUM_ENVS (default 32), OUT_ROOT (default dmps_verify/models),
-#   SET (default empty: space-separated NAME=VALUE training settings, each passed as --set NAME=VALUE),
+#   SET (default "crossing=true", the shipped models' observation: space-separated NAME=VALUE training settings,
+#   each passed as --set NAME=VALUE; SET= trains without them),
 #   DMPS_SET (default "dmps_horizon=20 safety_tolerance=0.05": added to SET for the three DMPS variants).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,7 +20,7 @@ VARIANTS=${VARIANTS:-"dmps vanilla rs am dmps-no-pred dmps-no-grad"}
 PARALLEL=${PARALLEL:-2}
 export NUM_ENVS=${NUM_ENVS:-32}
 export OUT_ROOT=${OUT_ROOT:-dmps_verify/models}
-export SET=${SET:-}
+export SET=${SET-"crossing=true"}
 export DMPS_SET=${DMPS_SET-"dmps_horizon=20 safety_tolerance=0.05"}
 mkdir -p runs/train_logs
 
