@@ -67,6 +67,11 @@ class TrainArgs:
     from the start, DMPS-MAPPO's vehicles learnt to wait before the robot corridors for the whole
     episode; after 40% of the budget in light traffic they cross (docs/RESULTS.md)."""
     lr: float = 3e-4
+    lr_final: float | None = None
+    """The actors' and critics' learning rate at the end of the budget, reached linearly from ``lr``
+    (the linear decay of the MAPPO reference code, there to 0); None: ``lr`` throughout. It follows
+    the agent-steps done, so a resumed run continues the same schedule. The DMPS model's rate
+    (``dmps_lr``) stays constant: its critic has to keep up with the policy."""
     epochs: int = 5
     minibatches: int = 4
     gamma: float = 0.99
@@ -265,6 +270,8 @@ class TrainArgs:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainArgs.{name} must be >= 1")
         curriculum_stages(self.curriculum, self.density)  # raises on a malformed schedule
+        if not self.lr > 0 or (self.lr_final is not None and not 0 <= self.lr_final <= self.lr):
+            raise ValueError(f"TrainArgs: lr must be > 0 and lr_final in [0, lr], got {self.lr}, {self.lr_final}")
         if self.discrete_init not in ("gaussian", "uniform"):
             raise ValueError(f"TrainArgs.discrete_init must be 'gaussian' or 'uniform', got {self.discrete_init!r}")
         if self.held_cost not in ("all", "ahead", "closing"):
@@ -896,13 +903,25 @@ class Trainer:
         returns = adv + denorm
         return adv, returns, acted
 
+    def lr_now(self, agent_steps: int | None = None) -> float:
+        """The actors' and critics' learning rate after ``agent_steps`` (default: those done) of the
+        budget (``lr_final``)."""
+        args = self.args
+        if args.lr_final is None:
+            return args.lr
+        done = min((self.agent_steps if agent_steps is None else agent_steps) / args.steps, 1.0)
+        return args.lr + (args.lr_final - args.lr) * done
+
     def update(self, r: Rollout) -> dict:
         args, a, nv = self.args, self.agents, self.nv
+        lr = self.lr_now(self.agent_steps - len(r.obs) * args.num_envs * self.env.n_slots)  # at the rollout's start
+        for group in self.opt.param_groups:
+            group["lr"] = lr
         adv, returns, acted = self.gae(r)
         obs, glob = torch.stack(r.obs), torch.stack(r.glob)
         act, logp_old = torch.stack(r.act), torch.stack(r.logp)
         values_old = torch.stack(r.value)
-        stats = {}
+        stats = {"lr": self.opt.param_groups[0]["lr"]}  # what the optimiser steps with
         groups = [
             ("v", slice(0, nv), a.actor_v, a.critic_v, a.vnorm_v),
             ("r", slice(nv, None), a.actor_r, a.critic_r, a.vnorm_r),
