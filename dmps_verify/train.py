@@ -462,6 +462,8 @@ class Rollout:
     corrected: list
     snaps: list
     """Per step (and once after the last): the physical state the held-action targets start from."""
+    start_agent_steps: int = 0
+    """The trainer's agent-steps when the rollout began (the learning rate's point of the budget)."""
 
 
 def effective_action(
@@ -738,7 +740,7 @@ class Trainer:
 
     # --- rollout
     def rollout(self) -> Rollout:
-        r = Rollout(*[[] for _ in range(14)])
+        r = Rollout(*[[] for _ in range(14)], start_agent_steps=self.agent_steps)
         keep_snaps = self.spec.uses_dmps_model and self.args.held_samples > 0
         for _ in range(self.args.rollout_len):
             obs = self.obs
@@ -903,20 +905,17 @@ class Trainer:
         returns = adv + denorm
         return adv, returns, acted
 
-    def lr_now(self, agent_steps: int | None = None) -> float:
-        """The actors' and critics' learning rate after ``agent_steps`` (default: those done) of the
-        budget (``lr_final``)."""
+    def lr_now(self, agent_steps: int) -> float:
+        """The actors' and critics' learning rate after ``agent_steps`` of the budget (``lr_final``)."""
         args = self.args
         if args.lr_final is None:
             return args.lr
-        done = min((self.agent_steps if agent_steps is None else agent_steps) / args.steps, 1.0)
-        return args.lr + (args.lr_final - args.lr) * done
+        return args.lr + (args.lr_final - args.lr) * min(agent_steps / args.steps, 1.0)
 
     def update(self, r: Rollout) -> dict:
         args, a, nv = self.args, self.agents, self.nv
-        lr = self.lr_now(self.agent_steps - len(r.obs) * args.num_envs * self.env.n_slots)  # at the rollout's start
         for group in self.opt.param_groups:
-            group["lr"] = lr
+            group["lr"] = self.lr_now(r.start_agent_steps)
         adv, returns, acted = self.gae(r)
         obs, glob = torch.stack(r.obs), torch.stack(r.glob)
         act, logp_old = torch.stack(r.act), torch.stack(r.logp)

@@ -759,16 +759,15 @@ def test_linear_lr_decay_follows_the_agent_steps_and_reaches_the_optimiser(tmp_p
     args = TrainArgs(variant="vanilla", steps=1000, num_envs=2, lr=3e-4, lr_final=0.0, out=str(tmp_path / "d"))
     tr = Trainer(args)
     for done, want in ((0, 3e-4), (250, 2.25e-4), (1000, 0.0), (1500, 0.0)):
-        tr.agent_steps = done
-        assert tr.lr_now() == pytest.approx(want, abs=1e-12)
-    assert Trainer(dataclasses.replace(args, lr_final=None)).lr_now() == 3e-4
+        assert tr.lr_now(done) == pytest.approx(want, abs=1e-12)
+    assert Trainer(dataclasses.replace(args, lr_final=None)).lr_now(500) == 3e-4
     with pytest.raises(ValueError, match="lr_final"):
         TrainArgs(variant="vanilla", lr=3e-4, lr_final=1e-3)
     out = tmp_path / "m"
     assert main(["train", "--variant", "vanilla", "--out", str(out), *TINY, "--set", "lr_final=0"]) == 0
-    rows = json.loads((out / "final.json").read_text())["info"]["history"]
+    info = json.loads((out / "final.json").read_text())["info"]
+    rows, steps = info["history"], info["args"]["steps"]
     lrs = [row["lr"] for row in rows]
-    steps = json.loads((out / "final.json").read_text())["info"]["args"]["steps"]
     assert lrs[0] == pytest.approx(3e-4) and all(b < a for a, b in zip(lrs, lrs[1:]))
     # each update runs at the rate of the agent-steps done before its rollout
     before = [0] + [row["agent_steps"] for row in rows[:-1]]
