@@ -72,6 +72,11 @@ class TrainArgs:
     (the linear decay of the MAPPO reference code, there to 0); None: ``lr`` throughout. It follows
     the agent-steps done, so a resumed run continues the same schedule. The DMPS model's rate
     (``dmps_lr``) stays constant: its critic has to keep up with the policy."""
+    average_from: float | None = None
+    """Stochastic weight averaging: from this fraction of the budget on, the weights ``final`` ships are
+    the running mean of the agents' weights after each iteration (every network, the DMPS model
+    included), while training goes on from the raw weights. The raw last weights are saved beside it as
+    ``last``. None: ``final`` holds the last weights (the shipped models)."""
     epochs: int = 5
     minibatches: int = 4
     gamma: float = 0.99
@@ -272,6 +277,8 @@ class TrainArgs:
         curriculum_stages(self.curriculum, self.density)  # raises on a malformed schedule
         if not self.lr > 0 or (self.lr_final is not None and not 0 <= self.lr_final <= self.lr):
             raise ValueError(f"TrainArgs: lr must be > 0 and lr_final in [0, lr], got {self.lr}, {self.lr_final}")
+        if self.average_from is not None and not 0 <= self.average_from < 1:
+            raise ValueError(f"TrainArgs.average_from must be in [0, 1) or None, got {self.average_from}")
         if self.discrete_init not in ("gaussian", "uniform"):
             raise ValueError(f"TrainArgs.discrete_init must be 'gaussian' or 'uniform', got {self.discrete_init!r}")
         if self.held_cost not in ("all", "ahead", "closing"):
@@ -661,6 +668,10 @@ class Trainer:
         self.held_replay: tuple[torch.Tensor, ...] | None = None
         """The held-action replay (``TrainArgs.held_buffer``): obs, held, target, valid."""
         self.wall_s = 0.0
+        self.average: dict[str, torch.Tensor] | None = None
+        """The running mean of the agents' weights (``TrainArgs.average_from``); None before it starts."""
+        self.averaged = 0
+        """Iterations in ``average``."""
         self.episode_stats = new_episode_stats()
         self.episode_id = torch.zeros(args.num_envs, dtype=torch.long)
 
@@ -1103,7 +1114,37 @@ class Trainer:
         }
         if self.held_replay is not None:
             state["held_replay"] = dict(zip(HELD_FIELDS, self.held_replay, strict=True))
+        if self.average is not None:
+            state["average"] = self.average
         return state
+
+    def accumulate_average(self) -> None:
+        """Adds the agents' current weights to the running mean, once the budget reaches ``average_from``.
+        Floating-point tensors are averaged; any other buffer is the current one."""
+        start = self.args.average_from
+        if start is None or self.agent_steps < start * self.args.steps:
+            return
+        self.averaged += 1
+        now = self.agents.state_dict()
+        if self.average is None:
+            self.average = {k: v.detach().clone() for k, v in now.items()}
+            return
+        for k, v in now.items():
+            if v.is_floating_point():
+                self.average[k] += (v.detach() - self.average[k]) / self.averaged
+            else:
+                self.average[k] = v.detach().clone()
+
+    def save_final(self) -> None:
+        """``final``: the weights to ship, the running mean where ``average_from`` is set (and the raw
+        last weights as ``last``), else the last weights."""
+        if self.average is None:
+            if self.args.average_from is not None:
+                raise RuntimeError("TrainArgs.average_from: the run ended before any weights were averaged")
+            self.save("final", weights_only=True)
+            return
+        self.save("last", weights_only=True)
+        checkpoint.save(self.args.out, "final", {"agents": self.average}, self.info())
 
     def info(self) -> dict:
         return {
@@ -1119,6 +1160,7 @@ class Trainer:
             "history": self.history,
             "episode_stats": self.episode_stats,
             "stage": self.stage,
+            "averaged": self.averaged,
         }
 
     def save(self, name: str = "latest", weights_only: bool = False) -> Path:
@@ -1135,6 +1177,8 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         if "held_replay" in state:
             self.held_replay = tuple(state["held_replay"][k] for k in HELD_FIELDS)
+        self.average = state.get("average")
+        self.averaged = info.get("averaged", 0)
         for key in ("iteration", "agent_steps", "next_scenario", "wall_s", "history"):
             setattr(self, key, info[key])
         # Checkpoints from before the per-class counters hold the totals only: their other keys start at zero.
@@ -1193,6 +1237,7 @@ def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None
         roll = tr.rollout()
         stats = tr.update(roll)
         tr.iteration += 1
+        tr.accumulate_average()
         tr.wall_s += time.perf_counter() - t0
         row = {
             "iteration": tr.iteration,
@@ -1214,7 +1259,7 @@ def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None
         if tr.iteration % args.checkpoint_every == 0:
             tr.save()
     tr.save()
-    tr.save("final", weights_only=True)
+    tr.save_final()
     if writer is not None:
         writer.close()
     return tr

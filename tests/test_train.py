@@ -768,7 +768,41 @@ def test_linear_lr_decay_follows_the_agent_steps_and_reaches_the_optimiser(tmp_p
     info = json.loads((out / "final.json").read_text())["info"]
     rows, steps = info["history"], info["args"]["steps"]
     lrs = [row["lr"] for row in rows]
-    assert lrs[0] == pytest.approx(3e-4) and all(b < a for a, b in zip(lrs, lrs[1:]))
+    assert lrs[0] == pytest.approx(3e-4) and all(b < a for a, b in zip(lrs, lrs[1:], strict=False))
     # each update runs at the rate of the agent-steps done before its rollout
     before = [0] + [row["agent_steps"] for row in rows[:-1]]
     assert lrs == pytest.approx([3e-4 * (1 - min(d / steps, 1.0)) for d in before])
+
+
+def test_weight_averaging_ships_the_mean_of_the_iterates_and_survives_a_resume(tmp_path):
+    args = TrainArgs(variant="dmps", steps=4800, num_envs=4, rollout_len=24, average_from=0.5, out=str(tmp_path / "d"))
+    tr = Trainer(args)
+    tr.reset_all()
+    iterates = []
+    while tr.agent_steps < args.steps:
+        tr.update(tr.rollout())
+        tr.accumulate_average()
+        if tr.agent_steps >= 0.5 * args.steps:
+            iterates.append({k: v.clone() for k, v in tr.agents.state_dict().items()})
+    assert tr.averaged == len(iterates) >= 2
+    for k, v in tr.average.items():
+        if v.is_floating_point():
+            torch.testing.assert_close(v, torch.stack([it[k] for it in iterates]).mean(0), rtol=1e-5, atol=1e-6)
+    moved = [k for k in tr.average if not torch.equal(tr.average[k], iterates[-1][k])]
+    assert any(k.startswith("actor_v.") for k in moved) and any(k.startswith("dmps.") for k in moved)
+    with pytest.raises(ValueError, match="average_from"):
+        TrainArgs(variant="vanilla", average_from=1.0)
+
+    # through the CLI, stopped half-way and resumed: final holds the mean, last the raw weights
+    out = tmp_path / "m"
+    half = ["--steps", "2400", "--num-envs", "4", "--rollout-len", "12", "--checkpoint-every", "1"]
+    assert main(["train", "--variant", "vanilla", "--out", str(out), *half, "--set", "average_from=0.25"]) == 0
+    first = json.loads((out / "final.json").read_text())["info"]["averaged"]
+    resumed = ["train", "--variant", "vanilla", "--out", str(out), *TINY, "--resume", "--set", "average_from=0.25"]
+    assert main(resumed) == 0
+    info = json.loads((out / "final.json").read_text())["info"]
+    assert first == 2 and info["averaged"] == 4  # every iteration from a quarter of each budget on
+    final, _ = checkpoint.load(out, "final")
+    last, _ = checkpoint.load(out, "last")
+    assert not torch.equal(final["agents"]["actor_v.net.0.weight"], last["agents"]["actor_v.net.0.weight"])
+    load_policy(out)
