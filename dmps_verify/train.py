@@ -243,6 +243,11 @@ class TrainArgs:
     push_threshold: float = 0.3
     checkpoint_every: int = 10
     """Iterations between checkpoints."""
+    snapshot_every: int = 0
+    """Iterations between weight-only snapshots ``snap<agent-steps>``, kept beside ``final`` for choosing
+    among the last iterates (``scripts/select_snapshot.py``); 0: none (the shipped models)."""
+    snapshot_from: float = 0.8
+    """The fraction of the budget the snapshots start at."""
     compile: bool = False
     """Compile the simulator's heavy kernels."""
 
@@ -277,6 +282,11 @@ class TrainArgs:
         curriculum_stages(self.curriculum, self.density)  # raises on a malformed schedule
         if not self.lr > 0 or (self.lr_final is not None and not 0 <= self.lr_final <= self.lr):
             raise ValueError(f"TrainArgs: lr must be > 0 and lr_final in [0, lr], got {self.lr}, {self.lr_final}")
+        if self.snapshot_every < 0 or not 0 <= self.snapshot_from < 1:
+            raise ValueError(
+                f"TrainArgs: snapshot_every must be >= 0 and snapshot_from in [0, 1), got {self.snapshot_every}, "
+                f"{self.snapshot_from}"
+            )
         if self.average_from is not None and not 0 <= self.average_from < 1:
             raise ValueError(f"TrainArgs.average_from must be in [0, 1) or None, got {self.average_from}")
         if self.discrete_init not in ("gaussian", "uniform"):
@@ -1135,6 +1145,12 @@ class Trainer:
             else:
                 self.average[k] = v.detach().clone()
 
+    def snapshot_due(self) -> bool:
+        """Whether this iteration's weights are kept as a snapshot (``TrainArgs.snapshot_every``)."""
+        a = self.args
+        late = self.agent_steps >= a.snapshot_from * a.steps
+        return a.snapshot_every > 0 and late and self.iteration % a.snapshot_every == 0
+
     def save_final(self) -> None:
         """``final``: the weights to ship, the running mean where ``average_from`` is set (and the raw
         last weights as ``last``), else the last weights."""
@@ -1196,9 +1212,9 @@ class Trainer:
 HELD_FIELDS = ("obs", "held", "target", "valid")
 """The held-action replay's tensors, in ``held_action_loss``'s argument order."""
 
-RESUMABLE_CHANGES = frozenset({"steps", "out", "compile", "checkpoint_every"})
+RESUMABLE_CHANGES = frozenset({"steps", "out", "compile", "checkpoint_every", "snapshot_every", "snapshot_from"})
 """Settings a run may be resumed with changed: a longer budget, a moved folder, compilation and the
-checkpoint interval change nothing of what it learns."""
+checkpoint and snapshot intervals change nothing of what it learns."""
 
 
 class ResumeMismatch(ValueError):
@@ -1258,6 +1274,8 @@ def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None
             progress(row)
         if tr.iteration % args.checkpoint_every == 0:
             tr.save()
+        if tr.snapshot_due():
+            tr.save(f"snap{tr.agent_steps}", weights_only=True)
     tr.save()
     tr.save_final()
     if writer is not None:

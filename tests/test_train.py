@@ -806,3 +806,19 @@ def test_weight_averaging_ships_the_mean_of_the_iterates_and_survives_a_resume(t
     last, _ = checkpoint.load(out, "last")
     assert not torch.equal(final["agents"]["actor_v.net.0.weight"], last["agents"]["actor_v.net.0.weight"])
     load_policy(out)
+
+
+def test_snapshots_keep_the_late_iterates_and_load(tmp_path):
+    out = tmp_path / "s"
+    settings = ["--set", "snapshot_every=1", "--set", "snapshot_from=0.5"]
+    assert main(["train", "--variant", "vanilla", "--out", str(out), *TINY, *settings]) == 0
+    snaps = sorted(p.name for p in out.glob("snap*.json"))
+    assert snaps == ["snap2400.json", "snap3600.json", "snap4800.json"]  # 1,200 agent-steps an iteration
+    last, _ = checkpoint.load(out, "snap4800")
+    final, _ = checkpoint.load(out, "final")
+    assert all(torch.equal(last["agents"][k], v) for k, v in final["agents"].items())
+    early, _ = checkpoint.load(out, "snap2400")
+    assert not torch.equal(early["agents"]["actor_v.net.0.weight"], final["agents"]["actor_v.net.0.weight"])
+    load_policy(out, "snap3600")
+    with pytest.raises(ValueError, match="snapshot_from"):
+        TrainArgs(variant="vanilla", snapshot_from=1.0)
