@@ -1154,13 +1154,9 @@ class Trainer:
     def save_final(self) -> None:
         """``final``: the weights to ship, the running mean where ``average_from`` is set (and the raw
         last weights as ``last``), else the last weights."""
-        if self.average is None:
-            if self.args.average_from is not None:
-                raise RuntimeError("TrainArgs.average_from: the run ended before any weights were averaged")
-            self.save("final", weights_only=True)
-            return
-        self.save("last", weights_only=True)
-        checkpoint.save(self.args.out, "final", {"agents": self.average}, self.info())
+        if self.average is not None:
+            self.save("last", weights_only=True)
+        self.save("final", weights_only=True, agents=self.average)
 
     def info(self) -> dict:
         return {
@@ -1179,9 +1175,13 @@ class Trainer:
             "averaged": self.averaged,
         }
 
-    def save(self, name: str = "latest", weights_only: bool = False) -> Path:
-        """``latest`` carries everything needed to resume; ``final`` (weights_only) just the networks."""
-        state = {"agents": self.agents.state_dict()} if weights_only else self.state()
+    def save(self, name: str = "latest", weights_only: bool = False, agents: dict | None = None) -> Path:
+        """``latest`` carries everything needed to resume; ``final`` (weights_only) just the networks,
+        ``agents``' weights where given, else the current ones."""
+        if weights_only:
+            state = {"agents": self.agents.state_dict() if agents is None else agents}
+        else:
+            state = self.state()
         return checkpoint.save(self.args.out, name, state, self.info())
 
     def restore(self, name: str = "latest") -> None:

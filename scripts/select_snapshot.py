@@ -13,12 +13,10 @@ import json
 import re
 from pathlib import Path
 
-import torch
-from diag_args import checkpoint_parser
+from diag_args import checkpoint_parser, run_and_report
 from rich.progress import track
 
 from dmps_verify.policies import load_policy
-from dmps_verify.simulate import run_episodes, scenarios_for
 
 
 def candidates(folder: Path) -> list[str]:
@@ -41,12 +39,10 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None, help="write the rows and the choice here")
     opt = parser.parse_args()
     folder = Path(opt.folder)
-    scenarios = scenarios_for(opt.density, opt.episodes, opt.seed0)
     rows = []
     for name in track(candidates(folder), description=f"validating {folder.name}"):
         pol = load_policy(folder, name)
-        with torch.no_grad():
-            m = run_episodes(scenarios, pol, pol.cfg).metrics
+        m = run_and_report(opt, pol, pol.cfg, detail=f"{name}: ").metrics
         rows.append(
             {
                 "name": name,
@@ -55,7 +51,6 @@ def main() -> None:
                 "score": score(m),
             }
         )
-        print(f"{name:>14}: collisions {rows[-1]['collisions']:5.1f}%  success {rows[-1]['success']:5.1f}%")
     best = max(rows, key=lambda r: r["score"])
     print(f"{folder} ({opt.episodes} {opt.density} episodes from seed {opt.seed0}): best {best['name']}")
     if opt.json:
