@@ -66,6 +66,12 @@ class TrainArgs:
     the lighter scenarios leave some empty). Empty: ``density`` throughout. Trained in dense traffic
     from the start, DMPS-MAPPO's vehicles learnt to wait before the robot corridors for the whole
     episode; after 40% of the budget in light traffic they cross (docs/RESULTS.md)."""
+    curriculum_mix: float = 0.0
+    """After the curriculum's lighter stages, this share of the scenarios is still drawn from its first
+    stage's density (each scenario's draw fixed by its index, so a resumed run draws the same). Easier
+    scenes kept in the mix are a guard against forgetting: at the switch to dense traffic one class's
+    training success can fall to 0 and stay there (docs/RESULTS.md, twenty-second session). 0: the
+    final stage's density only (the shipped models)."""
     lr: float = 3e-4
     lr_final: float | None = None
     """The actors' and critics' learning rate at the end of the budget, reached linearly from ``lr``
@@ -279,7 +285,12 @@ class TrainArgs:
         for name in ("steps", "num_envs", "rollout_len", "epochs", "minibatches", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainArgs.{name} must be >= 1")
-        curriculum_stages(self.curriculum, self.density)  # raises on a malformed schedule
+        stages = curriculum_stages(self.curriculum, self.density)  # raises on a malformed schedule
+        if not 0 <= self.curriculum_mix < 1 or (self.curriculum_mix > 0 and len(stages) == 1):
+            raise ValueError(
+                f"TrainArgs.curriculum_mix must be in [0, 1), and above 0 only with a curriculum, got "
+                f"{self.curriculum_mix} with curriculum {self.curriculum!r}"
+            )
         if not self.lr > 0 or (self.lr_final is not None and not 0 <= self.lr_final <= self.lr):
             raise ValueError(f"TrainArgs: lr must be > 0 and lr_final in [0, lr], got {self.lr}, {self.lr_final}")
         if self.snapshot_every < 0 or not 0 <= self.snapshot_from < 1:
@@ -366,6 +377,15 @@ def curriculum_stages(spec: str, final: str) -> list[tuple[str, float]]:
     if any(DENSITIES[name][0] > DENSITIES[final][0] or DENSITIES[name][1] > DENSITIES[final][1] for name, _ in stages):
         raise ValueError(f"TrainArgs.curriculum: every stage must fit {final!r}'s slots")
     return [*stages, (final, 1.0)]
+
+
+def mixed_in(index: int, share: float) -> bool:
+    """Whether scenario ``index`` is one of the ``share`` drawn from the curriculum's first density
+    (``TrainArgs.curriculum_mix``): a uniform draw fixed by the index, independent of the scenario's own."""
+    if share <= 0:
+        return False
+    gen = torch.Generator().manual_seed(index ^ 0x5DEECE66D)
+    return float(torch.rand((), generator=gen)) < share
 
 
 def team_credit(
@@ -702,7 +722,11 @@ class Trainer:
         return self.team if started else None
 
     def _scenario(self):
-        s = generate(self.density_now(), self.args.seed * 1_000_003 + self.next_scenario)
+        index = self.args.seed * 1_000_003 + self.next_scenario
+        density = self.density_now()
+        if self.stage == len(self.stages) - 1 and mixed_in(index, self.args.curriculum_mix):
+            density = self.stages[0][0]
+        s = generate(density, index)
         self.next_scenario += 1
         return s
 

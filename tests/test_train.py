@@ -248,6 +248,38 @@ def test_curriculum_draws_lighter_traffic_first_then_the_training_density():
     assert fresh.env.batch.present.shape == (2, 25)
 
 
+def test_curriculum_mix_keeps_a_share_of_the_first_density_after_the_switch():
+    from dmps_verify.train import mixed_in
+
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="curriculum_mix"):
+            TrainArgs(curriculum="light:0.4", curriculum_mix=bad)
+    with pytest.raises(ValueError, match="curriculum_mix"):
+        TrainArgs(curriculum="", curriculum_mix=0.2)
+    draws = [mixed_in(i, 0.25) for i in range(4000)]
+    assert 0.22 < sum(draws) / len(draws) < 0.28
+    assert draws == [mixed_in(i, 0.25) for i in range(4000)]  # fixed by the index
+    assert not any(mixed_in(i, 0.0) for i in range(200))
+
+    def draw(tr, n):
+        return [tr._scenario() for _ in range(n)]
+
+    def size(s):
+        return len(s.vehicles), len(s.robots)
+
+    args = dict(variant="vanilla", steps=1000, num_envs=2, curriculum="light:0.5")
+    plain, mixed = Trainer(TrainArgs(**args)), Trainer(TrainArgs(**args, curriculum_mix=0.3))
+    early = draw(mixed, 20)
+    assert early == draw(plain, 20) and {size(s) for s in early} == {(3, 4)}  # the light stage is unchanged
+    plain.agent_steps = mixed.agent_steps = 600
+    got, dense = draw(mixed, 200), draw(plain, 200)
+    assert {size(s) for s in dense} == {(10, 15)}
+    light = [size(g) == (3, 4) for g in got]
+    assert 0.15 < sum(light) / len(light) < 0.45
+    # every other scenario is the very dense one the plain run draws at that index
+    assert all(g == d for g, d, lt in zip(got, dense, light) if not lt)
+
+
 def test_a_policy_trained_dense_acts_per_class_in_light_traffic(tmp_path):
     """The slot split comes from the batch, not from the training layout (10 vehicle slots)."""
     from dmps_verify.simulate import scenarios_for
