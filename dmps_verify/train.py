@@ -70,7 +70,8 @@ class TrainArgs:
     """After the curriculum's lighter stages, this share of the scenarios is still drawn from its first
     stage's density (each scenario's draw fixed by its index, so a resumed run draws the same). Easier
     scenes kept in the mix are a guard against forgetting: at the switch to dense traffic one class's
-    training success can fall to 0 and stay there (docs/RESULTS.md, twenty-second session). 0: the
+    training success can fall to 0 and stay there (docs/RESULTS.md, twenty-second session). Tried at
+    0.25 on a seed whose vehicles froze, it did not stop the freeze (twenty-third session). 0: the
     final stage's density only (the shipped models)."""
     lr: float = 3e-4
     lr_final: float | None = None
