@@ -73,6 +73,19 @@ class TrainArgs:
     training success can fall to 0 and stay there (docs/RESULTS.md, twenty-second session). Tried at
     0.25 on a seed whose vehicles froze, it did not stop the freeze (twenty-third session). 0: the
     final stage's density only (the shipped models)."""
+    freeze_floor: float = 0.0
+    """Freeze guard, in percent of a class's agents: after the curriculum's lighter stages, when the
+    training success of the vehicles or of the robots, averaged over the last ``freeze_window``
+    iterations, falls below this, new scenarios are drawn from the curriculum's first density again
+    until that class is back at ``freeze_recover``; then the final density returns. At the switch to
+    dense traffic one class can learn to stand at its start for the whole episode and stay there (2 of
+    6 seeds with 64 scenes, docs/RESULTS.md); the lighter traffic is where it had learnt to move. The
+    state is saved with the checkpoint. 0: off (the shipped models)."""
+    freeze_recover: float = 50.0
+    """The class's training success, percent, averaged over ``freeze_window`` iterations, that ends a
+    ``freeze_floor`` fallback."""
+    freeze_window: int = 4
+    """Iterations the freeze guard averages a class's training success over."""
     lr: float = 3e-4
     lr_final: float | None = None
     """The actors' and critics' learning rate at the end of the budget, reached linearly from ``lr``
@@ -292,6 +305,13 @@ class TrainArgs:
                 f"TrainArgs.curriculum_mix must be in [0, 1), and above 0 only with a curriculum, got "
                 f"{self.curriculum_mix} with curriculum {self.curriculum!r}"
             )
+        if self.freeze_floor and not (0 < self.freeze_floor < self.freeze_recover <= 100 and len(stages) > 1):
+            raise ValueError(
+                f"TrainArgs.freeze_floor must be in (0, freeze_recover) with freeze_recover <= 100, and above 0 only "
+                f"with a curriculum, got {self.freeze_floor}, {self.freeze_recover} with curriculum {self.curriculum!r}"
+            )
+        if self.freeze_window < 1:
+            raise ValueError(f"TrainArgs.freeze_window must be >= 1, got {self.freeze_window}")
         if not self.lr > 0 or (self.lr_final is not None and not 0 <= self.lr_final <= self.lr):
             raise ValueError(f"TrainArgs: lr must be > 0 and lr_final in [0, lr], got {self.lr}, {self.lr_final}")
         if self.snapshot_every < 0 or not 0 <= self.snapshot_from < 1:
@@ -378,6 +398,23 @@ def curriculum_stages(spec: str, final: str) -> list[tuple[str, float]]:
     if any(DENSITIES[name][0] > DENSITIES[final][0] or DENSITIES[name][1] > DENSITIES[final][1] for name, _ in stages):
         raise ValueError(f"TrainArgs.curriculum: every stage must fit {final!r}'s slots")
     return [*stages, (final, 1.0)]
+
+
+def freeze_fallback(history: list[dict], falling_back: bool, floor: float, recover: float, window: int) -> bool:
+    """The freeze guard's state after the last row of ``history`` (``TrainArgs.freeze_floor``): whether the
+    next scenarios come from the curriculum's first density. It starts when the vehicles' or the robots'
+    training success, averaged over the last ``window`` rows (iterations where none of the class ended are
+    skipped), is below ``floor``, and ends once every class that set it off is back at ``recover``."""
+    if not floor or not history:
+        return falling_back
+    means = {}
+    for c in ("v", "r"):
+        xs = [row[f"{c}/success_rate"] for row in history[-window:]]
+        xs = [x for x in xs if not math.isnan(x)]
+        means[c] = sum(xs) / len(xs) if xs else math.nan
+    if falling_back:
+        return any(m < recover for m in means.values() if not math.isnan(m))
+    return any(m < floor for m in means.values() if not math.isnan(m))
 
 
 def mixed_in(index: int, share: float) -> bool:
@@ -672,6 +709,8 @@ class Trainer:
         self.stages = curriculum_stages(args.curriculum, args.density)
         self.stage = 0
         """Index of the curriculum stage reached."""
+        self.falling_back = False
+        """The freeze guard's fallback to the first density is on (``TrainArgs.freeze_floor``)."""
         self.env = IntersectionEnv(self.cfg, n_v, n_r, compile=args.compile)
         self.nv = n_v
         low, high = self.env.stepper.low, self.env.stepper.high
@@ -716,6 +755,16 @@ class Trainer:
         self.stage = max(self.stage, due)
         return self.stages[self.stage][0]
 
+    def update_guard(self) -> None:
+        """After an iteration's history row: the freeze guard's state for the next scenarios. It watches
+        only the final stage; its rows before that stage do not count."""
+        a = self.args
+        in_final = [row for row in self.history if row["density"] == a.density]
+        if self.stage == len(self.stages) - 1:
+            self.falling_back = freeze_fallback(
+                in_final, self.falling_back, a.freeze_floor, a.freeze_recover, a.freeze_window
+            )
+
     def team_coef(self) -> torch.Tensor | None:
         """(N,) ``team_progress`` per slot's class at the current point of the budget; None while it is
         off (all zero, or before ``team_progress_from``)."""
@@ -725,7 +774,7 @@ class Trainer:
     def _scenario(self):
         index = self.args.seed * 1_000_003 + self.next_scenario
         density = self.density_now()
-        if self.stage == len(self.stages) - 1 and mixed_in(index, self.args.curriculum_mix):
+        if self.stage == len(self.stages) - 1 and (self.falling_back or mixed_in(index, self.args.curriculum_mix)):
             density = self.stages[0][0]
         s = generate(density, index)
         self.next_scenario += 1
@@ -1197,6 +1246,7 @@ class Trainer:
             "history": self.history,
             "episode_stats": self.episode_stats,
             "stage": self.stage,
+            "falling_back": self.falling_back,
             "averaged": self.averaged,
         }
 
@@ -1226,6 +1276,7 @@ class Trainer:
         fresh = new_episode_stats()
         self.episode_stats = fresh | {k: v for k, v in info["episode_stats"].items() if k in fresh}
         self.stage = info.get("stage", 0)  # checkpoints from before it: derived from the budget again
+        self.falling_back = info.get("falling_back", False)
         changed = resume_mismatch(self.args, info["args"])
         if changed:
             raise ResumeMismatch(
@@ -1285,11 +1336,13 @@ def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None
             "agent_steps": tr.agent_steps,
             "wall_s": round(tr.wall_s, 2),
             "density": tr.density_now(),
+            "fallback": tr.falling_back,
             **episode_rates(tr.episode_stats),
             "step_reward": float(torch.stack(roll.reward)[torch.stack(roll.acted)].mean()),
             **stats,
         }
         tr.history.append(row)
+        tr.update_guard()
         tr.episode_stats = new_episode_stats()
         if writer is not None:
             for k, v in row.items():

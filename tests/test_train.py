@@ -277,7 +277,88 @@ def test_curriculum_mix_keeps_a_share_of_the_first_density_after_the_switch():
     light = [size(g) == (3, 4) for g in got]
     assert 0.15 < sum(light) / len(light) < 0.45
     # every other scenario is the very dense one the plain run draws at that index
-    assert all(g == d for g, d, lt in zip(got, dense, light) if not lt)
+    assert all(g == d for g, d, lt in zip(got, dense, light, strict=True) if not lt)
+
+
+def test_freeze_guard_falls_back_to_the_first_density_while_a_class_stands_and_survives_a_resume(tmp_path):
+    from dmps_verify.train import freeze_fallback
+
+    for bad in (dict(freeze_floor=60.0), dict(freeze_floor=-1.0), dict(freeze_floor=10.0, freeze_recover=101.0)):
+        with pytest.raises(ValueError, match="freeze_floor"):
+            TrainArgs(curriculum="light:0.4", **bad)
+    with pytest.raises(ValueError, match="freeze_floor"):
+        TrainArgs(curriculum="", freeze_floor=10.0)
+    with pytest.raises(ValueError, match="freeze_window"):
+        TrainArgs(freeze_window=0)
+
+    def rows(*pairs):
+        return [{"v/success_rate": v, "r/success_rate": r} for v, r in pairs]
+
+    nan = math.nan
+    guard = dict(floor=10.0, recover=50.0, window=2)
+    assert not freeze_fallback(rows((80, 70), (60, 12)), False, **guard)  # robots' mean 41
+    assert freeze_fallback(rows((80, 8), (60, 0)), False, **guard)  # robots' mean 4
+    assert freeze_fallback(rows((2, 70), (nan, 80), (4, 90)), False, **guard)  # vehicles: NaN skipped, mean 3
+    assert freeze_fallback(rows((80, 30), (60, 60)), True, **guard)  # robots at 45: still falling back
+    assert not freeze_fallback(rows((80, 40), (60, 60)), True, **guard)  # both back at 50 or more
+    assert not freeze_fallback(rows((0, 0)), False, 0.0, 50.0, 2)  # off
+    assert freeze_fallback([], True, **guard)  # no row yet: the state stays
+
+    def size(s):
+        return len(s.vehicles), len(s.robots)
+
+    args = TrainArgs(
+        variant="vanilla",
+        steps=1000,
+        num_envs=2,
+        curriculum="light:0.5",
+        out=str(tmp_path),
+        freeze_floor=10.0,
+        freeze_window=2,
+    )
+    tr = Trainer(args)
+    tr.agent_steps = 600
+    tr.density_now()  # the final stage
+    tr.history = [{"density": "light", "v/success_rate": 0.0, "r/success_rate": 0.0}]
+    tr.update_guard()
+    assert not tr.falling_back  # rows from the lighter stages do not count
+    tr.history += [{"density": "dense", "v/success_rate": 70.0, "r/success_rate": r} for r in (5.0, 0.0)]
+    tr.update_guard()
+    assert tr.falling_back and {size(tr._scenario()) for _ in range(20)} == {(3, 4)}
+    tr.save()
+    resumed = Trainer(args)
+    resumed.restore()
+    assert resumed.falling_back and size(resumed._scenario()) == (3, 4)
+    resumed.history += [{"density": "dense", "v/success_rate": 70.0, "r/success_rate": r} for r in (60.0, 55.0)]
+    resumed.update_guard()
+    assert not resumed.falling_back and {size(resumed._scenario()) for _ in range(20)} == {(10, 15)}
+    # Off, the same rows change nothing.
+    plain = Trainer(dataclasses.replace(args, freeze_floor=0.0))
+    plain.agent_steps, plain.history = 600, tr.history
+    plain.density_now()
+    plain.update_guard()
+    assert not plain.falling_back
+
+
+def test_the_freeze_guard_runs_in_training_and_its_rows_say_when_it_fell_back(tmp_path, monkeypatch):
+    import dmps_verify.train as train_mod
+
+    real = train_mod.episode_rates
+    # TINY's iterations end no episode; the robots are made to look frozen from the third one on.
+    calls = iter(range(100))
+    monkeypatch.setattr(
+        train_mod,
+        "episode_rates",
+        lambda s: real(s) | {"v/success_rate": 80.0, "r/success_rate": 0.0 if next(calls) >= 2 else 90.0},
+    )
+    out = tmp_path / "g"
+    guard = ["--set", "curriculum=light:0.25", "--set", "freeze_floor=10", "--set", "freeze_window=1"]
+    assert main(["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), *TINY, *guard]) == 0
+    info = json.loads((out / "latest.json").read_text())["info"]
+    flags = [row["fallback"] for row in info["history"]]
+    # the switch comes after the first iteration; the third row turns the fallback on for the fourth
+    assert [row["density"] for row in info["history"]][1:] == ["dense"] * 3
+    assert flags == [False, False, False, True] and info["falling_back"]
 
 
 def test_a_policy_trained_dense_acts_per_class_in_light_traffic(tmp_path):
