@@ -80,7 +80,9 @@ class TrainArgs:
     until that class is back at ``freeze_recover``; then the final density returns. At the switch to
     dense traffic one class can learn to stand at its start for the whole episode and stay there (2 of
     6 seeds with 64 scenes, docs/RESULTS.md); the lighter traffic is where it had learnt to move. The
-    state is saved with the checkpoint. 0: off (the shipped models)."""
+    state is saved with the checkpoint. Tried at 10 on the two frozen seeds it did not cure the freeze: the
+    class moved again in light scenes and stood again each time the dense ones came back (twenty-fourth
+    session). 0: off (the shipped models)."""
     freeze_recover: float = 50.0
     """The class's training success, percent, averaged over ``freeze_window`` iterations, that ends a
     ``freeze_floor`` fallback."""
