@@ -406,12 +406,12 @@ def freeze_fallback(history: list[dict], falling_back: bool, floor: float, recov
     """The freeze guard's state after the last row of ``history`` (``TrainArgs.freeze_floor``): whether the
     next scenarios come from the curriculum's first density. It starts when the vehicles' or the robots'
     training success, averaged over the last ``window`` rows (iterations where none of the class ended are
-    skipped), is below ``floor``, and ends once every class that set it off is back at ``recover``."""
+    skipped), is below ``floor``, and ends once both classes are back at ``recover``."""
     if not floor or not history:
         return falling_back
     means = {}
     for c in ("v", "r"):
-        xs = [row[f"{c}/success_rate"] for row in history[-window:]]
+        xs = [row.get(f"{c}/success_rate", math.nan) for row in history[-window:]]  # older rows: totals only
         xs = [x for x in xs if not math.isnan(x)]
         means[c] = sum(xs) / len(xs) if xs else math.nan
     if falling_back:
