@@ -21,7 +21,10 @@ def main() -> None:
     parser.add_argument("dest", type=Path)
     parser.add_argument("--selection", type=Path, default=None)
     opt = parser.parse_args()
-    checkpoint.load(opt.run, opt.name)  # refuses a missing, truncated or tampered iterate
+    try:
+        checkpoint.load(opt.run, opt.name)  # refuses a missing, truncated or tampered iterate
+    except checkpoint.CheckpointError as exc:
+        raise SystemExit(f"take_iterate: {exc}") from None
     opt.dest.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(opt.run / f"{opt.name}.safetensors", opt.dest / "final.safetensors")
     doc = json.loads((opt.run / f"{opt.name}.json").read_text())
