@@ -402,6 +402,18 @@ def curriculum_stages(spec: str, final: str) -> list[tuple[str, float]]:
     return [*stages, (final, 1.0)]
 
 
+def class_success_means(history: list[dict], window: int) -> dict[str, float]:
+    """``{"v": ..., "r": ...}``: each class's training success, percent, averaged over the last ``window``
+    history rows; rows where none of the class ended (NaN), or that predate the per-class counters, are
+    skipped (NaN when none is left)."""
+    means = {}
+    for c in ("v", "r"):
+        xs = [row.get(f"{c}/success_rate", math.nan) for row in history[-window:]]
+        xs = [x for x in xs if not math.isnan(x)]
+        means[c] = sum(xs) / len(xs) if xs else math.nan
+    return means
+
+
 def freeze_fallback(history: list[dict], falling_back: bool, floor: float, recover: float, window: int) -> bool:
     """The freeze guard's state after the last row of ``history`` (``TrainArgs.freeze_floor``): whether the
     next scenarios come from the curriculum's first density. It starts when the vehicles' or the robots'
@@ -409,11 +421,7 @@ def freeze_fallback(history: list[dict], falling_back: bool, floor: float, recov
     skipped), is below ``floor``, and ends once both classes are back at ``recover``."""
     if not floor or not history:
         return falling_back
-    means = {}
-    for c in ("v", "r"):
-        xs = [row.get(f"{c}/success_rate", math.nan) for row in history[-window:]]  # older rows: totals only
-        xs = [x for x in xs if not math.isnan(x)]
-        means[c] = sum(xs) / len(xs) if xs else math.nan
+    means = class_success_means(history, window)
     if falling_back:
         return any(m < recover for m in means.values() if not math.isnan(m))
     return any(m < floor for m in means.values() if not math.isnan(m))

@@ -14,15 +14,7 @@ import json
 import math
 from pathlib import Path
 
-
-def class_means(history: list[dict], iterations: int) -> dict[str, float]:
-    """Mean training success, percent, of each class over the last ``iterations`` rows (NaN rows skipped)."""
-    out = {}
-    for c, name in (("v", "vehicles"), ("r", "robots")):
-        xs = [row.get(f"{c}/success_rate", math.nan) for row in history[-iterations:]]
-        xs = [x for x in xs if not math.isnan(x)]
-        out[name] = sum(xs) / len(xs) if xs else math.nan
-    return out
+from dmps_verify.train import class_success_means
 
 
 def main() -> None:
@@ -39,7 +31,8 @@ def main() -> None:
             print(f"{run}: no final.json or latest.json")
             continue
         info = json.loads(path.read_text())["info"]
-        means = class_means(info["history"], opt.iterations)
+        per_class = class_success_means(info["history"], opt.iterations)
+        means = {"vehicles": per_class["v"], "robots": per_class["r"]}
         if all(math.isnan(m) for m in means.values()):
             print(f"{run}: no per-class training success in its log (a run from before the per-class counters)")
             continue
