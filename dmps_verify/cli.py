@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -26,6 +27,8 @@ class UsageError(Exception):
 
 
 err_console = Console(stderr=True)
+PROGRESS_LINE_S = 60.0
+"""``dmps-verify train`` without a terminal: seconds of training between two plain progress lines."""
 
 
 def _rate_cell(m: dict) -> str:
@@ -209,7 +212,11 @@ def cmd_train(args) -> int:
         TimeElapsedColumn(),
         TimeRemainingColumn(),
     )
-    with Progress(*columns, console=err_console) as bar:
+    # A live bar needs a terminal; a run in the background (nohup, a log file) gets a plain line instead,
+    # on its first iteration and then at most every PROGRESS_LINE_S seconds of training.
+    plain = not err_console.is_terminal
+    last_line = [-math.inf]
+    with Progress(*columns, console=err_console, disable=plain) as bar:
         task = bar.add_task(f"train {args.variant} s{args.seed}", total=args.steps, stats="")
 
         def show(row):
@@ -219,6 +226,15 @@ def cmd_train(args) -> int:
                 f" robots {row['r/success_rate']:.1f}%)"
             )
             bar.update(task, completed=min(row["agent_steps"], args.steps), stats=stats)
+            if plain and row["wall_s"] - last_line[0] >= PROGRESS_LINE_S:
+                last_line[0] = row["wall_s"]
+                print(
+                    f"train {args.variant} s{args.seed}: it {row['iteration']}  {row['agent_steps']:,} /"
+                    f" {args.steps:,} agent-steps ({100 * row['agent_steps'] / args.steps:.1f}%)"
+                    f"  {row['wall_s'] / 60:.1f} min  {row['density']}  {stats}",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
         try:
             tr = train(targs, resume=args.resume, progress=show)
@@ -226,7 +242,8 @@ def cmd_train(args) -> int:
             raise UsageError(str(exc)) from None
     console.print(
         f"trained {args.variant} seed {args.seed}: {tr.agent_steps:,} agent-steps, {tr.iteration} iterations, "
-        f"{tr.wall_s:.0f} s; checkpoint {Path(args.out) / 'final.safetensors'}"
+        f"{tr.wall_s:.0f} s; checkpoint {Path(args.out) / 'final.safetensors'}",
+        soft_wrap=True,
     )
     return 0
 

@@ -41,6 +41,21 @@ def test_train_save_resume_load(variant, tmp_path):
         assert "dmps/critic" in info2["history"][-1]
 
 
+def test_training_without_a_terminal_prints_plain_progress_lines(tmp_path, capsys, monkeypatch):
+    from dmps_verify import cli
+
+    out = tmp_path / "run"
+    assert main(["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), *TINY]) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("train vanilla s1: ")]
+    assert len(lines) == 1 and "it 1 " in lines[0] and "1,200 / 4,800 agent-steps (25.0%)" in lines[0]
+    assert "success" in lines[0] and "collision" in lines[0]
+    monkeypatch.setattr(cli, "PROGRESS_LINE_S", 0.0)  # a line every iteration, resumed ones included
+    more = ["--steps", "7200", "--num-envs", "4", "--rollout-len", "12", "--checkpoint-every", "1", "--resume"]
+    assert main(["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), *more]) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("train vanilla s1: ")]
+    assert [ln.split()[4] for ln in lines] == ["5", "6"]
+
+
 def test_truncated_or_tampered_checkpoint_is_refused(tmp_path):
     state = {"w": torch.arange(6.0).reshape(2, 3), "nested": {"k": [1, 2], "t": torch.ones(2)}}
     checkpoint.save(tmp_path, "c", state, {"note": "x"})
