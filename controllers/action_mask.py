@@ -76,7 +76,7 @@ def disc_offsets(is_vehicle: torch.Tensor, cfg: SimConfig) -> tuple[torch.Tensor
 
 
 def action_mask(batch, state, cfg: SimConfig, params: MaskParams = MaskParams()) -> tuple[torch.Tensor, torch.Tensor]:
-    """Valid-action masks: (B, Nv, 18) for vehicles and (B, Nr, 3) for robots."""
+    """Valid-action masks: (B, Nv, 30) for vehicles and (B, Nr, 3) for robots."""
     iv = batch.is_vehicle
     nv = int(iv.sum())
     b, n = state.speed_mps.shape
@@ -101,29 +101,45 @@ def action_mask(batch, state, cfg: SimConfig, params: MaskParams = MaskParams())
     # covers' bounding radii cannot hit, so the (i, j) grid is formed only for the remaining pairs.
     bound = off.abs().amax(-1) + rad  # (N,) bounding radius of each slot's disc cover
     o_bound = bound[idx]  # (B, N, k)
+    horizon_s = params.horizon * cfg.dt_s
+    checked = [step for step in range(1, params.horizon + 1) if step % params.check_every == 0]
+    t_checked = torch.tensor([step * cfg.dt_s for step in checked], dtype=dtype)  # (T,)
 
-    def forbidden(ego_pos, ego_hd, t_s, rows):
-        """ego_pos (B, n', K, 2), ego_hd (B, n', K) at time t_s; rows: slot slice of the egos."""
-        op = o_pos[:, rows] + o_vel[:, rows] * t_s  # (B, n', k, 2)
-        d = ego_pos[:, :, :, None, :] - op[:, :, None, :, :]  # (B, n', K, k, 2)
-        dd = (d * d).sum(-1)
-        reach = rad[rows][None, :, None] + o_rad[:, rows] + params.margin_m  # (B, n', k)
+    def forbidden(ego_x, ego_y, ego_hd, rows, cap):
+        """(B, n', K): some checked step of each candidate comes within reach of a partner.
+
+        ego_x, ego_y, ego_hd (B, n', T, K): the candidates' centres and headings at the checked steps
+        ``t_checked``; rows: slot slice of the egos; cap (B, n'): a speed no candidate exceeds, so that an
+        ego's centre is within cap t of where it starts. A partner farther from that disc at a checked
+        step than both covers' bounding radii cannot pass the test below then, so only the remaining
+        (pair, step) combinations are formed (the result is the same as forming all of them)."""
         far = (bound[rows][None, :, None] + o_bound[:, rows] + params.margin_m) ** 2  # (B, n', k)
-        close = (dd < far[:, :, None, :]) & near_ok[:, rows][:, :, None, :]
-        bi, ri, ki, ji = close.nonzero(as_tuple=True)
-        d = d[bi, ri, ki, ji]  # (M, 2)
-        hd = ego_hd[bi, ri, ki]
+        op = o_pos[:, rows][..., None, :] + o_vel[:, rows][..., None, :] * t_checked[:, None]  # (B, n', k, T, 2)
+        gap = (state.pos_m[:, rows, None, None, :] - op).norm(dim=-1)  # from each ego's start
+        slack = 1e-3 + 1e-5 * gap  # covers rounding in positions of some 100 m
+        reach = cap[..., None, None] * t_checked + far.sqrt()[..., None]
+        qb, qr, qk, qt = (near_ok[:, rows, :, None] & (gap - slack < reach)).nonzero(as_tuple=True)  # Q
+        # x and y apart: contiguous (Q, K) grids, each term as |d|^2's two-element sum would form it
+        dx = ego_x[qb, qr, qt] - op[qb, qr, qk, qt, 0][:, None]
+        dy = ego_y[qb, qr, qt] - op[qb, qr, qk, qt, 1][:, None]
+        dd = dx * dx + dy * dy
+        close = dd < far[qb, qr, qk][:, None]
+        qi, ki = close.nonzero(as_tuple=True)  # M candidate (pair, step, action) triples
+        bi, ri, ji, ti = qb[qi], qr[qi], qk[qi], qt[qi]
+        d = torch.stack((dx[qi, ki], dy[qi, ki]), -1)  # (M, 2)
+        hd = ego_hd[bi, ri, ti, ki]
         e_dir = torch.stack((torch.cos(hd), torch.sin(hd)), -1)
         od = o_dir[:, rows][bi, ri, ji]
         de, do, eo = (d * e_dir).sum(-1), (d * od).sum(-1), (e_dir * od).sum(-1)
         a = off[rows][ri][:, :, None]  # (M, 3, 1) ego offsets
         bo = o_off[:, rows][bi, ri, ji][:, None, :]  # (M, 1, 3) other offsets
-        g2 = dd[bi, ri, ki, ji][:, None, None] + a * a + bo * bo + 2.0 * a * de[:, None, None]
+        g2 = dd[qi, ki][:, None, None] + a * a + bo * bo + 2.0 * a * de[:, None, None]
         g2 = g2 - 2.0 * bo * do[:, None, None] - 2.0 * a * bo * eo[:, None, None]
-        r = reach[bi, ri, ji]
-        hit = torch.zeros_like(close)
-        hit[bi, ri, ki, ji] = g2.flatten(1).amin(-1) < r * r
-        return hit.any(-1)
+        r = o_rad[:, rows][bi, ri, ji] + rad[rows][ri] + params.margin_m
+        hit = g2.flatten(1).amin(-1) < r * r
+        bad = torch.zeros(ego_hd.shape[0], ego_hd.shape[1], ego_hd.shape[3], dtype=torch.bool)
+        bad[bi[hit], ri[hit], ki[hit]] = True
+        return bad
 
     hv, wv = 0.5 * cfg.vehicle.length_m, 0.5 * cfg.vehicle.width_m
     edge_y = ROAD_EDGE_Y_M - params.edge_margin_m
@@ -146,6 +162,11 @@ def action_mask(batch, state, cfg: SimConfig, params: MaskParams = MaskParams())
             masks.append(~bad)
             continue
         is_veh_rows = rows.start == 0
+        speed_max = cfg.vehicle.speed_max_mps if is_veh_rows else cfg.robot.speed_max_mps
+        v0 = state.speed_mps[:, rows]
+        # Each step moves the centre by at most its mean speed x dt, and no speed exceeds this cap.
+        cap = torch.maximum(v0, (v0 + float(acts[:, 0].max()) * horizon_s).clamp(max=speed_max))
+        at_checks = []
         for step in range(1, params.horizon + 1):
             if is_veh_rows:
                 pos, hd, sp = vehicle_step(
@@ -157,8 +178,9 @@ def action_mask(batch, state, cfg: SimConfig, params: MaskParams = MaskParams())
                 pos = pos + move[..., None] * torch.stack((torch.cos(hd), torch.sin(hd)), -1)
                 sp = v_next
             if step % params.check_every == 0:
-                bad = bad | forbidden(pos, hd, step * cfg.dt_s, rows)
+                at_checks.append((pos[..., 0], pos[..., 1], hd))
                 if is_veh_rows:
                     bad = bad | off_road(pos, hd)
-        masks.append(~bad)
+        ego_x, ego_y, ego_hd = (torch.stack([c[i] for c in at_checks], 2) for i in range(3))  # (B, n', T, K)
+        masks.append(~(bad | forbidden(ego_x, ego_y, ego_hd, rows, cap)))
     return masks[0], masks[1]

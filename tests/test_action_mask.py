@@ -68,20 +68,30 @@ def reference_mask(batch, state, cfg, params):
     return out
 
 
-def dense_state(steps: int, seeds=(20_000_000, 20_000_001)):
+def dense_state(steps: int, seeds=(20_000_000, 20_000_001), random_actions: bool = False):
+    """Dense scenes after ``steps`` steps of zero actions (spawn speeds held) or of random ones (agents
+    speeding up, braking and steering, so that partners are at every range and closing speed)."""
     env = IntersectionEnv(SimConfig(), 10, 15, dtype=torch.float64)
     env.reset([generate("dense", s) for s in seeds])
+    gen = torch.Generator().manual_seed(steps)
     for _ in range(steps):
-        env.step(torch.zeros(len(seeds), 25, 2, dtype=torch.float64), observe=False)
+        a = torch.rand(len(seeds), 25, 2, generator=gen, dtype=torch.float64) * 2 - 1 if random_actions else 0.0
+        env.step(torch.zeros(len(seeds), 25, 2, dtype=torch.float64) + a, observe=False)
     return env
 
 
 @pytest.mark.parametrize(
-    ("steps", "params"),
-    [(60, MaskParams()), (110, MaskParams()), (110, MaskParams(horizon=12, k_nearest=6, margin_m=0.5))],
+    ("steps", "params", "random_actions"),
+    [
+        (60, MaskParams(), False),
+        (110, MaskParams(), False),
+        (110, MaskParams(horizon=12, k_nearest=6, margin_m=0.5), False),
+        (90, MaskParams(), True),
+        (140, MaskParams(horizon=16, check_every=3, margin_m=1.0), True),
+    ],
 )
-def test_pruned_mask_equals_the_direct_reference(steps, params):
-    env = dense_state(steps)
+def test_pruned_mask_equals_the_direct_reference(steps, params, random_actions):
+    env = dense_state(steps, random_actions=random_actions)
     mv, mr = action_mask(env.batch, env.state, env.cfg, params)
     rv, rr = reference_mask(env.batch, env.state, env.cfg, params)
     assert torch.equal(mv, rv) and torch.equal(mr, rr)
