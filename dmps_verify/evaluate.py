@@ -149,10 +149,12 @@ def evaluate(
     return results
 
 
-def _fmt(entry: dict, pct: bool) -> str:
+def _fmt(entry: dict) -> str:
+    """Two decimals throughout, so that a mean next to the paper's figure (4.84 against 4.8) reads as the claims
+    below the table judge it."""
     if not math.isfinite(entry["mean"]):
         return "n/a"
-    return f"{entry['mean']:.1f} +- {entry['std']:.1f}" if pct else f"{entry['mean']:.2f} +- {entry['std']:.2f}"
+    return f"{entry['mean']:.2f} +- {entry['std']:.2f}"
 
 
 def paper_claims(results: dict) -> list[dict]:
@@ -247,7 +249,7 @@ def write_tables(results: dict, out: Path) -> list[Path]:
         for v, r in rows.items():
             cells = []
             for k in keys:
-                cells.append(_fmt(r[k], k != "avg_delay_s" and k != "jerk_rms_mps3"))
+                cells.append(_fmt(r[k]))
                 p = paper[v].get(k)
                 cells.append("-" if p is None else f"{p:g}")
             lines.append(f"| {v} | " + " | ".join(cells) + " |")
