@@ -8,9 +8,8 @@ agent's spawn speed (the default), ``am`` lets the shipped AM-MAPPO (seed 0) dri
 queues and the yielding of a trained policy. ``--against`` also loads ``CHECKOUT/controllers/action_mask.py``
 (another version of the mask, e.g. a ``git worktree``), checks that both give the same masks, and alternates
 their calls on the same scenes: it prints both medians and their ratio, which a busy machine disturbs less
-than two separate runs. ``--steers`` replaces the vehicle steering set (the default
-is the shipped one); ``--k`` and ``--horizon`` set ``MaskParams``. Run with PYTHONPATH pointing at another
-checkout to time its mask on the same scenes (docs/BENCHMARKS.md).
+than two separate runs (docs/BENCHMARKS.md). ``--steers`` replaces the vehicle steering set (the default is
+the shipped one); ``--k`` and ``--horizon`` set ``MaskParams``.
 """
 
 import argparse
@@ -44,20 +43,19 @@ kw = {k: v for k, v in (("k_nearest", opt.k), ("horizon", opt.horizon)) if v is 
 params = am.MaskParams(**kw)
 cfg = SimConfig()
 scenes = [generate("dense", 20_000_000 + k) for k in range(opt.scenes)]
+policy = None
 if opt.driver == "am":
     from dmps_verify.policies import MODELS_DIR, load_policy
 
     policy = load_policy(MODELS_DIR / "am" / "seed0")
     cfg = policy.cfg
-    env = IntersectionEnv(cfg, 10, 15)
-    obs = env.reset(scenes)
-    for _ in range(80):
-        obs = env.step(policy(env.batch, env.state, obs)).obs
-else:
-    env = IntersectionEnv(cfg, 10, 15)
-    env.reset(scenes)
-    for _ in range(80):
+env = IntersectionEnv(cfg, 10, 15)
+obs = env.reset(scenes)
+for _ in range(80):
+    if policy is None:
         env.step(torch.zeros(opt.scenes, 25, 2), observe=False)
+    else:
+        obs = env.step(policy(env.batch, env.state, obs)).obs
 masks = {"this": am.action_mask}
 if opt.against:
     spec = importlib.util.spec_from_file_location("other_mask", Path(opt.against) / "controllers" / "action_mask.py")
