@@ -183,6 +183,19 @@ def _train_overrides(pairs: list[str]) -> dict:
     return out
 
 
+def episode_figures(row: dict, last: dict | None) -> str:
+    """The training figures of a progress line: those of ``row`` when its iteration ended episodes, else
+    those of ``last``, the latest iteration that did, with its number. Episodes last several rollouts and
+    the scenes start together, so many iterations end none and their rates are NaN."""
+    if last is None:
+        return "no episode ended yet"
+    text = (
+        f"collision {last['collision_rate']:.1f}%  success {last['success_rate']:.1f}%"
+        f" (vehicles {last['v/success_rate']:.1f}%, robots {last['r/success_rate']:.1f}%)"
+    )
+    return text if last is row else f"{text} at it {last['iteration']}"
+
+
 def cmd_train(args) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -216,15 +229,15 @@ def cmd_train(args) -> int:
     # on its first iteration and then at most every PROGRESS_LINE_S seconds of training.
     plain = not err_console.is_terminal
     last_line = [-math.inf]
+    last_episodes = [None]
     with Progress(*columns, console=err_console, disable=plain) as bar:
         task = bar.add_task(f"train {args.variant} s{args.seed}", total=args.steps, stats="")
 
         def show(row):
-            stats = (
-                f"reward/step {row['step_reward']:+.3f}  collision {row['collision_rate']:.1f}%"
-                f"  success {row['success_rate']:.1f}% (vehicles {row['v/success_rate']:.1f}%,"
-                f" robots {row['r/success_rate']:.1f}%)"
-            )
+            if math.isfinite(row["collision_rate"]):
+                last_episodes[0] = row
+            episodes = episode_figures(row, last_episodes[0])
+            stats = f"reward/step {row['step_reward']:+.3f}  {episodes}"
             bar.update(task, completed=min(row["agent_steps"], args.steps), stats=stats)
             if plain and row["wall_s"] - last_line[0] >= PROGRESS_LINE_S:
                 last_line[0] = row["wall_s"]

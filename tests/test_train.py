@@ -48,12 +48,24 @@ def test_training_without_a_terminal_prints_plain_progress_lines(tmp_path, capsy
     assert main(["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), *TINY]) == 0
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("train vanilla s1: ")]
     assert len(lines) == 1 and "it 1 " in lines[0] and "1,200 / 4,800 agent-steps (25.0%)" in lines[0]
-    assert "success" in lines[0] and "collision" in lines[0]
+    assert "no episode ended yet" in lines[0]  # TINY's iterations end no episode
     monkeypatch.setattr(cli, "PROGRESS_LINE_S", 0.0)  # a line every iteration, resumed ones included
     more = ["--steps", "7200", "--num-envs", "4", "--rollout-len", "12", "--checkpoint-every", "1", "--resume"]
     assert main(["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), *more]) == 0
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("train vanilla s1: ")]
     assert [ln.split()[4] for ln in lines] == ["5", "6"]
+
+
+def test_progress_figures_carry_the_last_iteration_that_ended_episodes():
+    from dmps_verify.cli import episode_figures
+
+    nan = float("nan")
+    rates = ("collision_rate", "success_rate", "v/success_rate", "r/success_rate")
+    ended = {"iteration": 7, **dict(zip(rates, (4.0, 80.0, 70.0, 90.0), strict=True))}
+    none = {"iteration": 8, **dict.fromkeys(rates, nan)}
+    assert episode_figures(none, None) == "no episode ended yet"
+    assert episode_figures(ended, ended) == "collision 4.0%  success 80.0% (vehicles 70.0%, robots 90.0%)"
+    assert episode_figures(none, ended) == "collision 4.0%  success 80.0% (vehicles 70.0%, robots 90.0%) at it 7"
 
 
 def test_truncated_or_tampered_checkpoint_is_refused(tmp_path):
