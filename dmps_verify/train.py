@@ -42,7 +42,7 @@ from sim.geometry import box_corners
 from sim.map import ROAD_EDGE_Y_M
 from sim.scenario import DENSITIES, generate
 from sim.spaces import PROPRIO_FEATURES, denormalize_action, normalize_action, slot_speed_max
-from sim.state import COLLIDED, FINISHED
+from sim.state import COLLIDED, FINISHED, ScenarioBatch, SimState
 
 N_PROPRIO = len(PROPRIO_FEATURES)
 
@@ -754,6 +754,8 @@ class Trainer:
         """Iterations in ``average``."""
         self.episode_stats = new_episode_stats()
         self.episode_id = torch.zeros(args.num_envs, dtype=torch.long)
+        self.obs: torch.Tensor | None = None
+        """(B, N, O) the observations the next step acts on; None before the scenes start."""
 
     # --- scenarios
     def density_now(self) -> str:
@@ -793,6 +795,40 @@ class Trainer:
     def reset_all(self):
         self.obs = self.env.reset([self._scenario() for _ in range(self.args.num_envs)])
         self.ep_return = torch.zeros(self.args.num_envs, self.env.n_slots)
+
+    def scenes(self) -> dict:
+        """The scenes in flight: the simulator's batch and state, the observations the next step acts
+        on, each scene's running return and episode counter. ``latest`` carries them, so that a resumed
+        run goes on with the same episodes and is bit-identical to one never stopped."""
+        env = self.env
+        return {
+            "batch": {f.name: getattr(env.batch, f.name) for f in dataclasses.fields(env.batch)},
+            "state": {f.name: getattr(env.state, f.name) for f in dataclasses.fields(env.state)},
+            "obs": self.obs,
+            "ep_return": self.ep_return,
+            "episode_id": self.episode_id,
+        }
+
+    def restore_scenes(self, saved: dict) -> None:
+        """Puts back the scenes ``scenes`` saved. Raises ``CheckpointError`` when they do not fit this
+        simulator (other fields or shapes)."""
+        want = {"batch": ScenarioBatch, "state": SimState}
+        for key, cls in want.items():
+            names = {f.name for f in dataclasses.fields(cls)}
+            if set(saved[key]) != names:
+                raise checkpoint.CheckpointError(
+                    f"{self.args.out}: the checkpoint's scenes hold {key} fields {sorted(saved[key])}, this simulator "
+                    f"has {sorted(names)}"
+                )
+        shape = (self.args.num_envs, self.env.n_slots)
+        if tuple(saved["obs"].shape) != (*shape, self.env.obs_dim):
+            raise checkpoint.CheckpointError(
+                f"{self.args.out}: the checkpoint's scenes have observations of shape {tuple(saved['obs'].shape)}, "
+                f"this run's are {(*shape, self.env.obs_dim)}"
+            )
+        self.env.batch = ScenarioBatch(**saved["batch"])
+        self.env.state = SimState(**saved["state"])
+        self.obs, self.ep_return, self.episode_id = saved["obs"], saved["ep_return"], saved["episode_id"]
 
     # --- acting
     @torch.no_grad()
@@ -1206,6 +1242,8 @@ class Trainer:
             "gen": self.gen.get_state(),
             "torch_rng": torch.get_rng_state(),
         }
+        if self.obs is not None:
+            state["scenes"] = self.scenes()
         if self.held_replay is not None:
             state["held_replay"] = dict(zip(HELD_FIELDS, self.held_replay, strict=True))
         if self.average is not None:
@@ -1278,6 +1316,8 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         if "held_replay" in state:
             self.held_replay = tuple(state["held_replay"][k] for k in HELD_FIELDS)
+        if "scenes" in state:  # checkpoints from before the twenty-seventh session: the scenes start afresh
+            self.restore_scenes(state["scenes"])
         self.average = state.get("average")
         self.averaged = info.get("averaged", 0)
         for key in ("iteration", "agent_steps", "next_scenario", "wall_s", "history"):
@@ -1333,7 +1373,8 @@ def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None
         writer = SummaryWriter(str(out / "tb"))
     except ImportError:  # pragma: no cover
         pass
-    tr.reset_all()
+    if tr.obs is None:  # a new run, or one resumed from a checkpoint without its scenes
+        tr.reset_all()
     while tr.agent_steps < args.steps:
         t0 = time.perf_counter()
         roll = tr.rollout()

@@ -962,3 +962,67 @@ def test_snapshots_keep_the_late_iterates_and_load(tmp_path):
     load_policy(out, "snap3600")
     with pytest.raises(ValueError, match="snapshot_from"):
         TrainArgs(variant="vanilla", snapshot_from=1.0)
+
+
+class _Stop(Exception):
+    """Stands for a session that ends in the middle of a run."""
+
+
+@pytest.mark.parametrize("variant", ["vanilla", "am", "dmps"])
+def test_a_resumed_run_is_bit_identical_to_an_uninterrupted_one(variant, tmp_path, monkeypatch):
+    from dmps_verify.train import train
+
+    # 2.4 s episodes, so that scenes end and restart (reset_at) before and after the stop.
+    shorter = TrainArgs.sim_config
+    short = lambda self, spec: dataclasses.replace(shorter(self, spec), episode_limit_s=2.4)  # noqa: E731
+    monkeypatch.setattr(TrainArgs, "sim_config", short)
+    base = {"variant": variant, "seed": 1, "steps": 6 * 2 * 10 * 25, "num_envs": 2, "rollout_len": 10}
+    base["checkpoint_every"] = 1
+    whole = train(TrainArgs(**base, out=str(tmp_path / "whole")))
+
+    def stop_at_4(row):
+        if row["iteration"] == 4:
+            raise _Stop  # before iteration 4's checkpoint: latest holds iteration 3, scenes under way
+
+    cut = TrainArgs(**base, out=str(tmp_path / "cut"))
+    with pytest.raises(_Stop):
+        train(cut, progress=stop_at_4)
+    resumed = train(cut, resume=True)
+    assert resumed.iteration == whole.iteration == 6
+    ended = [row["iteration"] for row in whole.history if row["episode_agents"] > 0]
+    assert min(ended) <= 3 < 4 < max(ended)  # scenes restarted before the stop and after the resume
+
+    def strip(rows):
+        return [{k: v for k, v in row.items() if k != "wall_s"} for row in rows]
+
+    assert json.dumps(strip(resumed.history)) == json.dumps(strip(whole.history))
+    assert resumed.next_scenario == whole.next_scenario
+    for name in ("final", "latest"):
+        a, _ = checkpoint.load(tmp_path / "whole", name)
+        b, _ = checkpoint.load(tmp_path / "cut", name)
+        flat_a, flat_b = {}, {}
+        checkpoint.flatten("s", a, flat_a, {})
+        checkpoint.flatten("s", b, flat_b, {})
+        assert flat_a.keys() == flat_b.keys()
+        for key in flat_a:
+            assert torch.equal(flat_a[key], flat_b[key]), key
+
+
+def test_a_checkpoint_without_its_scenes_resumes_afresh_and_one_with_foreign_scenes_is_refused(tmp_path):
+    out = tmp_path / "run"
+    assert main(["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), *TINY]) == 0
+    state, info = checkpoint.load(out, "latest")
+    assert set(state["scenes"]) == {"batch", "state", "obs", "ep_return", "episode_id"}
+    args = TrainArgs(**info["args"])
+    del state["scenes"]["state"]["status"]  # scenes from a simulator with other fields
+    checkpoint.save(out, "latest", state, info)
+    with pytest.raises(checkpoint.CheckpointError, match="status"):
+        Trainer(args).restore()
+    del state["scenes"]  # a checkpoint from before the scenes were saved: they start from new scenarios
+    checkpoint.save(out, "latest", state, info)
+    tr = Trainer(args)
+    tr.restore()
+    assert tr.obs is None and tr.iteration == 4
+    more = ["--steps", "6000", "--num-envs", "4", "--rollout-len", "12", "--checkpoint-every", "1", "--resume"]
+    assert main(["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), *more]) == 0
+    assert json.loads((out / "final.json").read_text())["info"]["iteration"] == 5
