@@ -1309,6 +1309,12 @@ class Trainer:
 
     def restore(self, name: str = "latest") -> None:
         state, info = checkpoint.load(self.args.out, name)
+        changed = resume_mismatch(self.args, info["args"])
+        if changed:
+            raise ResumeMismatch(
+                f"{self.args.out}: the run was started with other settings; resume it with the same ones "
+                f"({'; '.join(changed)}), or train into a new --out"
+            )
         self.agents.load_state_dict(state["agents"])
         self.opt.load_state_dict(state["opt"])
         self.dmps_opt.load_state_dict(state["dmps_opt"])
@@ -1327,12 +1333,6 @@ class Trainer:
         self.episode_stats = fresh | {k: v for k, v in info["episode_stats"].items() if k in fresh}
         self.stage = info.get("stage", 0)  # checkpoints from before it: derived from the budget again
         self.falling_back = info.get("falling_back", False)
-        changed = resume_mismatch(self.args, info["args"])
-        if changed:
-            raise ResumeMismatch(
-                f"{self.args.out}: the run was started with other settings; resume it with the same ones "
-                f"({'; '.join(changed)}), or train into a new --out"
-            )
 
 
 HELD_FIELDS = ("obs", "held", "target", "valid")
