@@ -8,4 +8,6 @@ settings.register_profile(
 )
 settings.register_profile("dev", deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
-torch.set_num_threads(2)
+# Two threads on the 2-core CI machine; OMP_NUM_THREADS, where set, wins (one thread beside a training run:
+# two OpenMP threads on a core that a training holds make every small op wait on the other).
+torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS") or 2))

@@ -972,11 +972,11 @@ class _Stop(Exception):
 def test_a_resumed_run_is_bit_identical_to_an_uninterrupted_one(variant, tmp_path, monkeypatch):
     from dmps_verify.train import train
 
-    # 2.4 s episodes, so that scenes end and restart (reset_at) before and after the stop.
+    # 3 s episodes, so that scenes end and restart (reset_at) before and after the stop.
     shorter = TrainArgs.sim_config
-    short = lambda self, spec: dataclasses.replace(shorter(self, spec), episode_limit_s=2.4)  # noqa: E731
+    short = lambda self, spec: dataclasses.replace(shorter(self, spec), episode_limit_s=3.0)  # noqa: E731
     monkeypatch.setattr(TrainArgs, "sim_config", short)
-    base = {"variant": variant, "seed": 1, "steps": 6 * 2 * 10 * 25, "num_envs": 2, "rollout_len": 10}
+    base = {"variant": variant, "seed": 1, "steps": 6 * 2 * 12 * 25, "num_envs": 2, "rollout_len": 12}
     base["checkpoint_every"] = 1
     whole = train(TrainArgs(**base, out=str(tmp_path / "whole")))
 
