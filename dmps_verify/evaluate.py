@@ -276,6 +276,35 @@ def write_tables(results: dict, out: Path) -> list[Path]:
     return written
 
 
+def training_curve(histories: list[list[dict]], points: int = 30):
+    """Smoothed mean and std of the training reward over seeds, per iteration.
+
+    Each seed's history runs to its shipped iterate, so the seeds' curves differ in length. The
+    curve runs to the longest; at each iteration it is over the seeds that reached it. Each seed is
+    smoothed on its own (a centred moving average over about 1/``points`` of the shortest run).
+
+    Returns ``(agent_steps, mean, std, n_seeds)`` as arrays of the longest curve's length.
+    """
+    import numpy as np
+
+    if not histories or not all(histories):
+        raise ValueError("every seed needs a non-empty training history")
+    k = max(1, min(len(h) for h in histories) // points)
+    longest = max(histories, key=len)
+    length = len(longest) - k + 1
+    x = np.array([h["agent_steps"] for h in longest], dtype=float)[(k - 1) // 2 :][:length]
+    ys = np.full((len(histories), length), np.nan)
+    for i, hist in enumerate(histories):
+        # On the longest run's agent-steps, so seeds with other rollout sizes line up too.
+        xi = np.array([h["agent_steps"] for h in hist], dtype=float)[(k - 1) // 2 :]
+        y = np.convolve([h["step_reward"] for h in hist], np.ones(k) / k, mode="valid")
+        ys[i] = np.interp(x, xi[: len(y)], y, left=np.nan, right=np.nan)
+    n = np.isfinite(ys).sum(0)
+    mean = np.nanmean(ys, 0)
+    std = np.sqrt(np.nanmean((ys - mean) ** 2, 0))
+    return x, mean, std, n
+
+
 def write_plots(results: dict, out: Path) -> list[Path]:
     """Training curves (cf. Fig. 3), bars of collisions (Fig. 4), success and delay (Fig. 5),
     the ablation (Fig. 6), and energy and jerk per variant."""
@@ -289,19 +318,17 @@ def write_plots(results: dict, out: Path) -> list[Path]:
     paths = []
     fig, ax = plt.subplots(figsize=(7, 4))
     for v, r in results.items():
-        curves = []
-        for hist in r["history"]:
-            x = np.array([h["agent_steps"] for h in hist], dtype=float)
-            y = np.array([h["step_reward"] for h in hist], dtype=float)
-            curves.append((x, y))
-        n = min(len(c[0]) for c in curves)
-        ys = np.stack([c[1][:n] for c in curves])
-        k = max(1, n // 30)
-        smooth = np.stack([np.convolve(y, np.ones(k) / k, mode="valid") for y in ys])
-        xs = curves[0][0][: smooth.shape[1]]
-        m, s = smooth.mean(0), smooth.std(0)
-        ax.plot(xs, m, label=v)
-        ax.fill_between(xs, m - s, m + s, alpha=0.2)
+        x, m, s, n = training_curve(r["history"])
+        full = n == len(r["history"])
+        (line,) = ax.plot(np.where(full, x, np.nan), np.where(full, m, np.nan), label=v)
+        ax.fill_between(x, m - s, m + s, where=full, alpha=0.2, color=line.get_color())
+        # Past the shortest seed's shipped iterate the mean is over the seeds that trained on to there.
+        fewer = ~full
+        fewer[:-1] |= fewer[1:]  # joined to the solid part
+        ax.plot(np.where(fewer, x, np.nan), m, ls="--", lw=1, color=line.get_color())
+        end_x = np.array([h[-1]["agent_steps"] for h in r["history"]], dtype=float)
+        end_y = m[np.searchsorted(x, end_x).clip(0, len(x) - 1)]
+        ax.plot(end_x, end_y, ls="none", marker="o", ms=3, color=line.get_color())
     # Curriculum stage changes (history rows name the scenario density they were trained on): the
     # reward drops where the traffic gets denser, which is the schedule, not a collapse.
     switches = {}
@@ -315,7 +342,7 @@ def write_plots(results: dict, out: Path) -> list[Path]:
         ax.annotate(f"{a} -> {b}", (x, 1.0), xycoords=("data", "axes fraction"), fontsize=7, ha="left", va="top")
     ax.set_xlabel("agent-steps")
     ax.set_ylabel("mean reward per agent-step (training)")
-    ax.set_title("Training curves (mean +- std over seeds)")
+    ax.set_title("Training curves (mean +- std over seeds; dashed: fewer seeds; dots: shipped iterates)", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     paths.append(out / "fig3_training.png")

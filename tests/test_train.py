@@ -1026,3 +1026,27 @@ def test_a_checkpoint_without_its_scenes_resumes_afresh_and_one_with_foreign_sce
     more = ["--steps", "6000", "--num-envs", "4", "--rollout-len", "12", "--checkpoint-every", "1", "--resume"]
     assert main(["train", "--variant", "vanilla", "--seed", "1", "--out", str(out), *more]) == 0
     assert json.loads((out / "final.json").read_text())["info"]["iteration"] == 5
+
+
+def test_the_training_curve_runs_to_the_longest_seed_and_averages_the_seeds_that_reached_each_point():
+    from dmps_verify.evaluate import training_curve
+
+    def hist(rewards, step=100):
+        return [{"agent_steps": step * (i + 1), "step_reward": r} for i, r in enumerate(rewards)]
+
+    short, long_ = hist([1.0] * 4), hist([3.0] * 4 + [5.0] * 4)
+    x, mean, std, n = training_curve([short, long_], points=4)  # k = 1: no smoothing
+    assert list(x) == [100, 200, 300, 400, 500, 600, 700, 800]
+    assert list(n) == [2] * 4 + [1] * 4
+    assert list(mean) == [2.0] * 4 + [5.0] * 4
+    assert list(std) == [1.0] * 4 + [0.0] * 4
+    # A seed logged at twice the rollout size lands on the same agent-steps.
+    coarse = hist([3.0] * 4, step=200)
+    x, mean, _, n = training_curve([hist([1.0] * 8), coarse], points=4)
+    assert list(n) == [1] + [2] * 7 and mean[3] == 2.0
+    # Smoothing is a centred moving average: a step in the reward stays where it happened.
+    x, mean, _, _ = training_curve([hist([0.0] * 10 + [1.0] * 11)], points=7)  # k = 3
+    assert len(x) == 19 and x[0] == 200
+    assert mean[list(x).index(1000)] == pytest.approx(1 / 3) and mean[list(x).index(1100)] == pytest.approx(2 / 3)
+    with pytest.raises(ValueError):
+        training_curve([short, []])
