@@ -157,17 +157,77 @@ def _fmt(entry: dict) -> str:
     return f"{entry['mean']:.2f} +- {entry['std']:.2f}"
 
 
+def welch_p(a: list[float], b: list[float]) -> float:
+    """Two-sided p-value of Welch's t-test (unequal variances); nan where both samples are constant."""
+    from scipy import stats
+
+    return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
+
+
+def t_interval(xs: list[float], level: float = 0.95) -> tuple[float, float]:
+    """Student-t confidence interval of the mean of ``xs`` (at least two values)."""
+    from scipy import stats
+
+    m, se = statistics.fmean(xs), statistics.stdev(xs) / math.sqrt(len(xs))
+    h = float(stats.t.ppf(0.5 + level / 2, len(xs) - 1)) * se
+    return m - h, m + h
+
+
 def paper_claims(results: dict) -> list[dict]:
     """The paper's claims that issue 3 checks, each decided on the seed means of ``results``:
-    ``{"claim", "holds" (True, False, or None when a variant is missing), "detail"}``. The
-    method-level comparisons are among Table I's four methods."""
+    ``{"claim", "holds" (True, False, or None when a variant is missing), "detail", "evidence"}``.
+    The method-level comparisons are among Table I's four methods.
+
+    ``evidence`` says how far the seeds bear the verdict out, where per-seed values are there (else
+    None): a comparison gives the difference of the means and the two-sided Welch t-test over the
+    training seeds (``welch``; for "lowest" or "highest", against the nearest rival), a threshold the
+    95% t interval of the mean. With three seeds a side these are a guide to the noise; the verdict
+    stays the one on the means."""
     mean = {v: {k: r[k]["mean"] for k in METRIC_KEYS} for v, r in results.items()}
     methods = [v for v in PAPER_TABLE1 if v in mean]
     claims = []
 
-    def add(claim: str, needs: list[str], test, detail) -> None:
+    def seeds(v: str, key: str) -> list[float] | None:
+        vals = results[v][key].get("per_seed")
+        vals = [x for x in vals if math.isfinite(x)] if vals else []
+        return vals if len(vals) > 1 else None
+
+    def add(claim: str, needs: list[str], test, detail, evidence=None) -> None:
         ok = all(v in mean for v in needs)
-        claims.append({"claim": claim, "holds": bool(test()) if ok else None, "detail": detail() if ok else "n/a"})
+        claims.append(
+            {
+                "claim": claim,
+                "holds": bool(test()) if ok else None,
+                "detail": detail() if ok else "n/a",
+                "evidence": evidence() if ok and evidence else None,
+            }
+        )
+
+    def compare(a: str, b: str, key: str) -> dict | None:
+        """``a`` against ``b`` on ``key``: difference of the seed means and Welch's test."""
+        xa, xb = seeds(a, key), seeds(b, key)
+        if xa is None or xb is None:
+            return None
+        p = welch_p(xa, xb)
+        text = f"{a} - {b} = {statistics.fmean(xa) - statistics.fmean(xb):+.2f}, Welch p = "
+        return {
+            "against": b,
+            "diff": statistics.fmean(xa) - statistics.fmean(xb),
+            "welch_p": p if math.isfinite(p) else None,
+            "text": text + ("n/a" if not math.isfinite(p) else f"{p:.2g}") + f" over {len(xa)} and {len(xb)} seeds",
+        }
+
+    def rival(v: str, key: str, best) -> dict | None:
+        """``v`` against the best of the other methods on ``key`` (``best``: min or max)."""
+        others = [u for u in methods if u != v]
+        return compare(v, best(others, key=lambda u: mean[u][key]), key) if others else None
+
+    def interval(v: str, key: str) -> dict | None:
+        xs = seeds(v, key)
+        if xs is None:
+            return None
+        lo, hi = t_interval(xs)
+        return {"ci95": [lo, hi], "text": f"95% t interval of the mean {lo:.2f}-{hi:.2f} over {len(xs)} seeds"}
 
     def ranked(key: str) -> str:
         return "ascending: " + ", ".join(f"{v} {mean[v][key]:.2f}" for v in sorted(methods, key=lambda v: mean[v][key]))
@@ -182,35 +242,50 @@ def paper_claims(results: dict) -> list[dict]:
             and sum(mean[v][col] == mean["dmps"][col] for v in methods) == 1
         ),
         lambda: ranked(col),
+        lambda: rival("dmps", col, min),
     )
     add(
         "DMPS-MAPPO has the highest success rate",
         full,
         lambda: max(methods, key=lambda v: mean[v][suc]) == "dmps",
         lambda: ranked(suc),
+        lambda: rival("dmps", suc, max),
     )
     add(
         "Vanilla MAPPO has the highest collision rate",
         full,
         lambda: max(methods, key=lambda v: mean[v][col]) == "vanilla",
         lambda: ranked(col),
+        lambda: rival("vanilla", col, max),
     )
     add(
         "AM-MAPPO has the longest delay",
         full,
         lambda: max(methods, key=lambda v: mean[v][dly]) == "am",
         lambda: ranked(dly),
+        lambda: rival("am", dly, max),
     )
     add(
-        "DMPS-MAPPO collisions <= 4.8%", ["dmps"], lambda: mean["dmps"][col] <= 4.8, lambda: f"{mean['dmps'][col]:.2f}%"
+        "DMPS-MAPPO collisions <= 4.8%",
+        ["dmps"],
+        lambda: mean["dmps"][col] <= 4.8,
+        lambda: f"{mean['dmps'][col]:.2f}%",
+        lambda: interval("dmps", col),
     )
-    add("DMPS-MAPPO success >= 81.6%", ["dmps"], lambda: mean["dmps"][suc] >= 81.6, lambda: f"{mean['dmps'][suc]:.2f}%")
+    add(
+        "DMPS-MAPPO success >= 81.6%",
+        ["dmps"],
+        lambda: mean["dmps"][suc] >= 81.6,
+        lambda: f"{mean['dmps'][suc]:.2f}%",
+        lambda: interval("dmps", suc),
+    )
     for abl in ("dmps-no-pred", "dmps-no-grad"):
         add(
             f"{abl} collides more than DMPS-MAPPO",
             ["dmps", abl],
             lambda a=abl: mean[a][col] > mean["dmps"][col],
             lambda a=abl: f"{a} {mean[a][col]:.2f}% vs dmps {mean['dmps'][col]:.2f}%",
+            lambda a=abl: compare(a, "dmps", col),
         )
     return claims
 
@@ -270,7 +345,19 @@ def write_tables(results: dict, out: Path) -> list[Path]:
                 "The paper's claims on these means:",
                 "",
             ]
-            lines += [f"- {c['claim']}: {verdict[c['holds']]} ({c['detail']})" for c in claims]
+            lines += [
+                f"- {c['claim']}: {verdict[c['holds']]} ({c['detail']}"
+                + (f"; {c['evidence']['text']}" if c["evidence"] else "")
+                + ")"
+                for c in claims
+            ]
+            lines += [
+                "",
+                "Each verdict is on the means, as the issue states them. Beside it, how far the seeds bear it",
+                "out: Welch's two-sided t-test between the training seeds of the two methods (for 'lowest' or",
+                "'highest', against the nearest rival), or the 95% t interval of the mean for a threshold. With",
+                "three seeds a side a p-value near 1 means the seeds cannot tell the two apart.",
+            ]
         (out / f"{name}.md").write_text("\n".join(lines) + "\n")
         written += [out / f"{name}.md", out / f"{name}.json"]
     return written

@@ -205,6 +205,47 @@ def test_paper_claims_are_decided_on_the_means():
     assert verdict["dmps-no-grad collides more than DMPS-MAPPO"] is False
     partial = paper_claims({"dmps": paper_like["dmps"]})
     assert [c["holds"] for c in partial[:4]] == [None] * 4 and partial[4]["holds"] is True
+    assert all(c["evidence"] is None for c in partial)  # no per-seed values
+
+
+def test_claims_carry_welch_tests_over_the_seeds_and_intervals_for_the_thresholds():
+    from dmps_verify.evaluate import METRIC_KEYS, paper_claims, t_interval, welch_p
+
+    # Welch's two-sided p for [1, 2, 3] against [4, 5, 6]: t = -3.674, 4 degrees of freedom (the incomplete beta
+    # function, integrated numerically); the 95% t interval of [1, 2, 3]: 2 -+ 4.303 / sqrt(3).
+    assert welch_p([1, 2, 3], [4, 5, 6]) == pytest.approx(0.0213116, abs=1e-6)
+    assert t_interval([1, 2, 3]) == pytest.approx((2 - 2.48414, 2 + 2.48414), abs=1e-4)
+
+    def row(col, suc, delay):
+        vals = {"collision_rate": col, "success_rate": suc, "avg_delay_s": delay}
+        return {
+            k: {
+                "mean": sum(vals.get(k, [0.0, 0.0])) / len(vals.get(k, [0.0, 0.0])),
+                "per_seed": vals.get(k, [0.0, 0.0]),
+            }
+            for k in METRIC_KEYS
+        }
+
+    results = {
+        "vanilla": row([20.0, 21.0, 22.0], [70.0, 71.0, 72.0], [4.0, 4.1, 4.2]),
+        "rs": row([10.0, 11.0, 12.0], [75.0, 76.0, 77.0], [4.0, 4.1, 4.2]),
+        "am": row([5.0, 6.0, 7.0], [60.0, 61.0, 62.0], [9.0, 9.1, 9.2]),
+        "dmps": row([4.0, 6.0, 8.0], [80.0, 82.0, 84.0], [5.0, 5.1, 5.2]),
+        "dmps-no-pred": row([4.0, 6.0, 8.0], [80.0, 81.0, 82.0], [5.0, 5.1, 5.2]),
+        "dmps-no-grad": row([9.0, 10.0, float("nan")], [80.0, 81.0, 82.0], [5.0, 5.1, 5.2]),
+    }
+    ev = {c["claim"]: c["evidence"] for c in paper_claims(results)}
+    lowest = ev["DMPS-MAPPO has the lowest collision rate"]
+    assert (
+        lowest["against"] == "am" and lowest["diff"] == pytest.approx(0.0) and lowest["welch_p"] == pytest.approx(1.0)
+    )
+    assert ev["DMPS-MAPPO has the highest success rate"]["against"] == "rs"
+    assert ev["Vanilla MAPPO has the highest collision rate"]["welch_p"] < 1e-3  # 20-22 against 10-12
+    assert ev["dmps-no-pred collides more than DMPS-MAPPO"]["welch_p"] == pytest.approx(1.0)
+    # A seed that did not evaluate (nan) is left out of the test, not counted as zero.
+    assert "over 2 and 3 seeds" in ev["dmps-no-grad collides more than DMPS-MAPPO"]["text"]
+    lo, hi = ev["DMPS-MAPPO collisions <= 4.8%"]["ci95"]
+    assert (lo, hi) == pytest.approx(t_interval([4.0, 6.0, 8.0])) and lo < 6.0 < hi
 
 
 def test_team_credit_adds_the_mean_progress_of_the_agents_that_acted():
