@@ -46,6 +46,8 @@ METRIC_KEYS = (
 LABELS = {
     "collision_rate": "collisions %",
     "vr_collision_rate": "vehicle-robot %",
+    "vv_collision_rate": "vehicle-vehicle %",
+    "rr_collision_rate": "robot-robot %",
     "success_rate": "success %",
     "avg_delay_s": "delay s",
     "energy_kwh_per_100km": "energy kWh/100km",
@@ -290,6 +292,36 @@ def paper_claims(results: dict) -> list[dict]:
     return claims
 
 
+COUNTED = ("collision_rate", "vr_collision_rate", "vv_collision_rate", "rr_collision_rate", "success_rate")
+"""The rates that each seed's table row gives with their count and 95% interval (DESIGN.md section 5)."""
+
+
+def per_seed_lines(rows: dict) -> list[str]:
+    """Markdown for each seed's rates: percent, count of agents, and the 95% interval the metrics carry."""
+    if not any("raw" in r for r in rows.values()):
+        return []
+
+    def cell(m: dict) -> str:
+        if "count" not in m:
+            return f"{m['value']:.2f}"
+        lo, hi = m["ci95"]
+        return f"{m['value']:.2f} ({m['count']}/{m['of']}; {lo:.2f}-{hi:.2f})"
+
+    lines = [
+        "",
+        "Per training seed: percent (count / agents; 95% interval), delay over the agents that finished:",
+        "",
+        "| method | seed | " + " | ".join(LABELS.get(k, k) for k in COUNTED) + " | delay s |",
+        "|" + "---|" * (3 + len(COUNTED)),
+    ]
+    for v, r in rows.items():
+        for seed, m in zip(r["seeds"], r.get("raw", []), strict=False):
+            cells = [cell(m[k]) if k in m else "-" for k in COUNTED]
+            delay = m.get("avg_delay_s", {}).get("value", math.nan)
+            lines.append(f"| {v} | {seed} | " + " | ".join(cells) + f" | {delay:.2f} |")
+    return lines
+
+
 def write_tables(results: dict, out: Path) -> list[Path]:
     """``table1.md/json`` (methods) and ``table2.md/json`` (ablations), paper figures beside ours."""
     out.mkdir(parents=True, exist_ok=True)
@@ -318,6 +350,11 @@ def write_tables(results: dict, out: Path) -> list[Path]:
             doc[v]["paper"] = paper[v]
             doc[v]["seeds"] = rows[v]["seeds"]
             doc[v]["episodes_per_seed"] = rows[v]["episodes"]
+            if name == "table1" and "raw" in rows[v]:
+                doc[v]["per_seed_counts"] = {
+                    seed: {k: m[k] for k in COUNTED if k in m}
+                    for seed, m in zip(rows[v]["seeds"], rows[v]["raw"], strict=True)
+                }
         (out / f"{name}.json").write_text(json.dumps(doc, indent=2) + "\n")
         head = "| method | " + " | ".join(f"{LABELS[k]} (ours) | {LABELS[k]} (paper)" for k in keys) + " |"
         lines = [head, "|" + "---|" * (1 + 2 * len(keys))]
@@ -358,6 +395,8 @@ def write_tables(results: dict, out: Path) -> list[Path]:
                 "'highest', against the nearest rival), or the 95% t interval of the mean for a threshold. With",
                 "three seeds a side a p-value near 1 means the seeds cannot tell the two apart.",
             ]
+        if name == "table1":
+            lines += per_seed_lines(rows)
         (out / f"{name}.md").write_text("\n".join(lines) + "\n")
         written += [out / f"{name}.md", out / f"{name}.json"]
     return written

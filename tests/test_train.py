@@ -106,6 +106,12 @@ def test_evaluate_writes_tables_and_plots(tmp_path, monkeypatch):
         entry = t1["dmps"][key]
         assert set(entry) == {"mean", "std", "per_seed"} and len(entry["per_seed"]) == 2
     assert t1["dmps"]["paper"]["collision_rate"] == 4.8
+    # Each seed's rates with their counts and 95% intervals (DESIGN.md section 5), in the JSON and the table.
+    counted = t1["dmps"]["per_seed_counts"]["seed1"]["collision_rate"]
+    assert counted["value"] == pytest.approx(100 * counted["count"] / counted["of"])
+    assert counted["ci95"][0] <= counted["value"] <= counted["ci95"][1]
+    assert f"({counted['count']}/{counted['of']}; " in (res / "table1.md").read_text()
+    assert "| dmps-no-grad | seed0 |" in (res / "table1.md").read_text()
     t2 = json.loads((res / "table2.json").read_text())
     assert set(t2) == {"dmps", "dmps-no-grad"}
     for fig in (
