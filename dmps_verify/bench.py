@@ -7,6 +7,8 @@ since the vectorised step computes them all).
 
 from __future__ import annotations
 
+import json
+import os
 import platform
 import statistics
 import time
@@ -402,3 +404,134 @@ def bench_safety(
         **extra,
     }
     return out
+
+
+# --- bench train: the trainer's throughput, and the time a shipped recipe needs for its budget
+
+
+def stage_rates_from_history(history: list[dict]) -> dict[str, float]:
+    """Median agent-steps/s of a run's own iterations, per curriculum density, from its history rows
+    (``wall_s`` is cumulative; the first row of each density, which may carry a compilation, is left out)."""
+    by_density: dict[str, list[float]] = {}
+    for prev, row in zip(history, history[1:], strict=False):
+        if prev.get("density") == row.get("density"):
+            dt = row["wall_s"] - prev["wall_s"]
+            if dt > 0:
+                by_density.setdefault(row["density"], []).append((row["agent_steps"] - prev["agent_steps"]) / dt)
+    return {d: statistics.median(r) for d, r in by_density.items()}
+
+
+def projected_minutes(stages: list[tuple[str, float]], steps: int, rates: dict[str, float]) -> float:
+    """Minutes of training iterations for ``steps`` agent-steps through the curriculum ``stages``
+    (``(density, end fraction)``, as ``train.curriculum_stages``) at ``rates`` agent-steps/s per density."""
+    start, total = 0.0, 0.0
+    for density, end in stages:
+        total += (end - start) * steps / rates[density]
+        start = end
+    return total / 60
+
+
+def bench_train(
+    variants: list[str],
+    iterations: int = 4,
+    warmup: int = 7,
+    models_root=None,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
+    """Training iterations (rollout and update) of each variant's shipped recipe, timed per density.
+
+    For each variant the trainer is built from the recorded settings of its first shipped seed and
+    starts from that seed's weights, so the scenes play out as they do late in a run (trained agents
+    drive, stop and finish; a fresh policy's scenes are cheaper). For each curriculum density the
+    budget is placed in the middle of its stage; ``warmup`` iterations are run untimed, then
+    ``iterations`` timed. Scenes that all start together make an iteration's cost follow their
+    episodes (the busiest in mid-episode: 10 to 19 s an iteration for AM-MAPPO), where a long run's
+    scenes are at every point of theirs. So the warm-up staggers them: before its iteration j, every
+    scene i with i mod ``warmup`` = j restarts. The default seven iterations of 6.4 s spread the starts
+    over a 45 s episode. The median iteration gives agent-steps/s, and ``projected_min`` the
+    minutes of iterations the recipe's whole budget takes at those rates (checkpoint writes not
+    counted; they take well under a second each). The seed's own log gives ``as_trained`` rates,
+    under whatever else ran on the machine then.
+
+    The light stage is timed with the trained weights, which keep more agents on the road than the
+    early policy that trains there, so its rate is on the slow side (docs/BENCHMARKS.md)."""
+    import dataclasses
+    import tempfile
+
+    from dmps_verify.policies import MODELS_DIR, load_policy, shipped_seeds
+    from dmps_verify.train import Trainer, curriculum_stages
+
+    root = MODELS_DIR if models_root is None else models_root
+    say = progress or (lambda msg: None)
+    out: dict = {}
+    for variant in variants:
+        seeds = shipped_seeds(variant, root)
+        if not seeds:
+            raise FileNotFoundError(f"no shipped {variant} checkpoint under {root / variant}")
+        policy = load_policy(seeds[0])
+        with tempfile.TemporaryDirectory() as tmp:
+            args = dataclasses.replace(policy.args, out=tmp)
+            tr = Trainer(args)
+            tr.agents.load_state_dict(policy.agents.state_dict())
+            stages = curriculum_stages(args.curriculum, args.density)
+            rates, per_iter = {}, {}
+            start = 0.0
+            for density, end in stages:
+                tr.agent_steps = int((start + end) / 2 * args.steps)
+                if tr.density_now() != density:
+                    raise RuntimeError(f"{variant}: stage {density} not reached at {tr.agent_steps} agent-steps")
+                tr.reset_all()
+                times = []
+                for i in range(warmup + iterations):
+                    if 0 < i < warmup:  # staggered starts: scene j restarts before warm-up iteration j mod warmup
+                        for j in range(i, args.num_envs, warmup):
+                            tr.obs = tr.env.reset_at(j, tr._scenario())
+                            tr.ep_return[j] = 0.0
+                            tr.episode_id[j] += 1
+                    t0 = time.perf_counter()
+                    before = tr.agent_steps
+                    tr.update(tr.rollout())
+                    if i >= warmup:
+                        times.append(time.perf_counter() - t0)
+                    say(
+                        f"{variant} {density}: iteration {i + 1}/{warmup + iterations} {time.perf_counter() - t0:.1f} s"
+                    )
+                step = tr.agent_steps - before
+                per_iter[density] = statistics.median(times)
+                rates[density] = step / per_iter[density]
+                start = end
+        history = json.loads((seeds[0] / "final.json").read_text())["info"]["history"]
+        as_trained = stage_rates_from_history(history)
+        out[variant] = {
+            "seed": seeds[0].name,
+            "steps": args.steps,
+            "num_envs": args.num_envs,
+            "stages": [list(s) for s in stages],
+            "iteration_s": per_iter,
+            "agent_steps_per_s": rates,
+            "projected_min": projected_minutes(stages, args.steps, rates),
+            "as_trained_agent_steps_per_s": as_trained,
+            "as_trained_projected_min": (
+                projected_minutes(stages, args.steps, as_trained) if all(d in as_trained for d, _ in stages) else None
+            ),
+        }
+    out["settings"] = {
+        "iterations": iterations,
+        "warmup": warmup,
+        "torch_threads": torch.get_num_threads(),
+        "machine": cpu_model(),
+    }
+    return out
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` where there is one), and the cores torch sees."""
+    name = platform.processor() or platform.machine()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{name}, {os.cpu_count()} logical CPUs"

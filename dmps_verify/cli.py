@@ -119,6 +119,8 @@ def cmd_layout(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.target == "train":
+        return _bench_train(args)
     if args.target == "dmps":
         return _bench_dmps(args)
     if args.target == "safety":
@@ -332,6 +334,55 @@ def _bench_safety(args) -> int:
         mark = "" if target is None else f"<= {target:g} ({'met' if rec['p50_ms'] <= target else 'NOT met'})"
         table.add_row(key, str(rec["n"]), f"{rec['p50_ms']:.3f}", f"{rec['p90_ms']:.3f}", f"{rec['p99_ms']:.3f}", mark)
     console.print(table)
+    console.print(json.dumps(res["settings"], indent=1))
+    return 0
+
+
+TRAIN_TARGET_MIN = 45.0
+"""Issue 3: training a variant to its shipped quality takes at most 45 minutes on the 2-core machine."""
+
+
+def _bench_train(args) -> int:
+    from controllers.variants import VARIANTS
+    from dmps_verify.bench import bench_train
+
+    variants = list(VARIANTS) if args.variants == "all" else [v.strip() for v in args.variants.split(",")]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        err_console.print(f"[red]unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}[/red]")
+        return 2
+    say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
+    res = bench_train(variants, iterations=args.iterations, warmup=args.warmup, progress=say)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    table = Table(
+        title=f"bench train: each shipped recipe's training iterations (medians); target <= {TRAIN_TARGET_MIN:g} min"
+    )
+    for col in ("variant", "density", "s/iter", "steps/s", "as trained", "minutes", "as trained"):
+        table.add_column(col)
+    for v in variants:
+        rec = res[v]
+        for i, (density, _) in enumerate(rec["stages"]):
+            trained = rec["as_trained_agent_steps_per_s"].get(density)
+            last = i == len(rec["stages"]) - 1
+            mins = rec["as_trained_projected_min"]
+            proj = rec["projected_min"]
+            mark = f"{proj:.1f} {'met' if proj <= TRAIN_TARGET_MIN else 'NOT met'}"
+            table.add_row(
+                v if i == 0 else "",
+                density,
+                f"{rec['iteration_s'][density]:.2f}",
+                f"{rec['agent_steps_per_s'][density]:,.0f}",
+                "-" if trained is None else f"{trained:,.0f}",
+                mark if last else "",
+                ("-" if mins is None else f"{mins:.1f}") if last else "",
+            )
+    console.print(table)
+    console.print(
+        "steps/s: agent-steps per second of training iterations here; as trained: the same from the shipped seed's "
+        "own log. minutes: the recipe's whole budget at these rates."
+    )
     console.print(json.dumps(res["settings"], indent=1))
     return 0
 
@@ -552,8 +603,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="docs/results")
     s.set_defaults(func=cmd_shield_check)
 
-    s = sub.add_parser("bench", help="benchmarks (sim, dmps, safety)")
-    s.add_argument("target", choices=("sim", "dmps", "safety"))
+    s = sub.add_parser("bench", help="benchmarks (sim, dmps, safety, train)")
+    s.add_argument("target", choices=("sim", "dmps", "safety", "train"))
+    s.add_argument("--variants", default="all", help="bench train: comma-separated variants, or all")
+    s.add_argument("--iterations", type=int, default=4, help="bench train: timed iterations per density")
+    s.add_argument(
+        "--warmup",
+        type=int,
+        default=7,
+        help="bench train: untimed iterations per density first, over which the scenes' starts are staggered",
+    )
     s.add_argument("--scenes", type=int, default=2, help="bench safety: dense scenes")
     s.add_argument("--nmpc-agents", type=int, default=8, help="bench safety: agents the NMPC is timed on")
     s.add_argument(
@@ -576,10 +635,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check_args(args) -> None:
-    for name in ("episodes", "batch_size", "steps", "repeats", "num_envs", "rollout_len", "checkpoint_every"):
+    for name in (
+        "episodes",
+        "batch_size",
+        "steps",
+        "repeats",
+        "num_envs",
+        "rollout_len",
+        "checkpoint_every",
+        "iterations",
+    ):
         v = getattr(args, name, None)
         if v is not None and v < 1:
             raise ScenarioError(f"--{name.replace('_', '-')}", f"must be >= 1, got {v}")
+    if getattr(args, "warmup", None) is not None and args.warmup < 0:
+        raise ScenarioError("--warmup", f"must be >= 0, got {args.warmup}")
 
 
 def main(argv: list[str] | None = None) -> int:
