@@ -485,9 +485,7 @@ def bench_train(
                 for i in range(warmup + iterations):
                     if 0 < i < warmup:  # staggered starts: scene j restarts before warm-up iteration j mod warmup
                         for j in range(i, args.num_envs, warmup):
-                            tr.obs = tr.env.reset_at(j, tr._scenario())
-                            tr.ep_return[j] = 0.0
-                            tr.episode_id[j] += 1
+                            tr.obs = tr.restart_scene(j)
                     t0 = time.perf_counter()
                     before = tr.agent_steps
                     tr.update(tr.rollout())

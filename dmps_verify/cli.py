@@ -363,12 +363,11 @@ def _bench_train(args) -> int:
         table.add_column(col)
     for v in variants:
         rec = res[v]
+        proj, mins = rec["projected_min"], rec["as_trained_projected_min"]
+        mark = f"{proj:.1f} {'met' if proj <= TRAIN_TARGET_MIN else 'NOT met'}"
         for i, (density, _) in enumerate(rec["stages"]):
             trained = rec["as_trained_agent_steps_per_s"].get(density)
             last = i == len(rec["stages"]) - 1
-            mins = rec["as_trained_projected_min"]
-            proj = rec["projected_min"]
-            mark = f"{proj:.1f} {'met' if proj <= TRAIN_TARGET_MIN else 'NOT met'}"
             table.add_row(
                 v if i == 0 else "",
                 density,

@@ -210,11 +210,11 @@ def paper_claims(results: dict) -> list[dict]:
         xa, xb = seeds(a, key), seeds(b, key)
         if xa is None or xb is None:
             return None
-        p = welch_p(xa, xb)
-        text = f"{a} - {b} = {statistics.fmean(xa) - statistics.fmean(xb):+.2f}, Welch p = "
+        p, diff = welch_p(xa, xb), statistics.fmean(xa) - statistics.fmean(xb)
+        text = f"{a} - {b} = {diff:+.2f}, Welch p = "
         return {
             "against": b,
-            "diff": statistics.fmean(xa) - statistics.fmean(xb),
+            "diff": diff,
             "welch_p": p if math.isfinite(p) else None,
             "text": text + ("n/a" if not math.isfinite(p) else f"{p:.2g}") + f" over {len(xa)} and {len(xb)} seeds",
         }
@@ -395,7 +395,6 @@ def write_tables(results: dict, out: Path) -> list[Path]:
                 "'highest', against the nearest rival), or the 95% t interval of the mean for a threshold. With",
                 "three seeds a side a p-value near 1 means the seeds cannot tell the two apart.",
             ]
-        if name == "table1":
             lines += per_seed_lines(rows)
         (out / f"{name}.md").write_text("\n".join(lines) + "\n")
         written += [out / f"{name}.md", out / f"{name}.json"]

@@ -796,6 +796,13 @@ class Trainer:
         self.obs = self.env.reset([self._scenario() for _ in range(self.args.num_envs)])
         self.ep_return = torch.zeros(self.args.num_envs, self.env.n_slots)
 
+    def restart_scene(self, i: int) -> torch.Tensor:
+        """Scene ``i`` restarts with the next scenario and a fresh return; returns the batch's observations."""
+        obs = self.env.reset_at(i, self._scenario())
+        self.episode_id[i] += 1
+        self.ep_return[i] = 0.0
+        return obs
+
     def scenes(self) -> dict:
         """The scenes in flight: the simulator's batch and state, the observations the next step acts
         on, each scene's running return and episode counter. ``latest`` carries them, so that a resumed
@@ -910,10 +917,8 @@ class Trainer:
             done_envs = torch.nonzero(res.done)[:, 0].tolist()
             for i in done_envs:
                 self._log_episode(i)
-                next_obs = self.env.reset_at(i, self._scenario())
-                self.episode_id[i] += 1
+                next_obs = self.restart_scene(i)
                 valid_next[i] = False  # the slot holds a new agent now
-                self.ep_return[i] = 0.0
             for lst, v in zip(
                 (r.obs, r.glob, r.act, r.exec_norm, r.logp, r.value, r.reward, r.acted, r.valid_next, r.cost),
                 (obs, glob, act, exec_norm, logp, value, reward, acted, valid_next, cost),
