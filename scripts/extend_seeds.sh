@@ -10,13 +10,15 @@
 #   4. the chosen iterate copied byte for byte into $STAGE/V/seedS (scripts/take_iterate.py);
 #   5. its evaluation, 200 dense episodes from seed 10,000,000, cached beside it (dmps-verify evaluate).
 # Every step is skipped when its output is there, so the script can be stopped and started again.
-# A lane's wall-clock times go to $ROOT/times.tsv (step, variant, seed, seconds).
-#   ROOT (default runs/m25x), STAGE (default runs/m25xs), TARGET (default 5 passing seeds),
+# The runs and their logs go to $ROOT; what a later session needs, on any machine, goes to $STAGE (tracked):
+# the staged seeds, and in $STAGE/log the choices of the iterate, the rule's verdicts and each step's
+# wall-clock seconds (times.tsv: step, variant, seed, seconds).
+#   ROOT (default runs/m25x), STAGE (default docs/results/m25x), TARGET (default 5 passing seeds),
 #   LANE1 / LANE2: a lane's variants, each as VARIANT:SEED,SEED,... (the seed numbers to try, in order).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=${ROOT:-runs/m25x}
-STAGE=${STAGE:-runs/m25xs}
+STAGE=${STAGE:-docs/results/m25x}
 TARGET=${TARGET:-5}
 SHIPPED=dmps_verify/models
 # The shipped seeds count towards TARGET; the next numbers follow the seeds already tried (docs/RESULTS.md):
@@ -24,10 +26,10 @@ SHIPPED=dmps_verify/models
 # rs tried 0-3 (1 failed), the others 0-2.
 LANE1=${LANE1:-"dmps:4,6,7,8 dmps-no-grad:3,4,5,6 rs:4,5,6,7"}
 LANE2=${LANE2:-"am:3,4,5,6 dmps-no-pred:3,4,5,6 vanilla:3,4,5,6"}
-mkdir -p "$ROOT" "$STAGE"
+mkdir -p "$ROOT" "$STAGE/log"
 PY=.venv/bin/python
 
-stamp() { printf '%s\t%s\t%s\t%s\n' "$1" "$2" "$3" "$4" >> "$ROOT/times.tsv"; }
+stamp() { printf '%s\t%s\t%s\t%s\n' "$1" "$2" "$3" "$4" >> "$STAGE/log/times.tsv"; }
 
 passing() {  # the variant's passing seeds: shipped ones plus the staged new ones
   local v=$1
@@ -39,7 +41,7 @@ passing() {  # the variant's passing seeds: shipped ones plus the staged new one
 
 one_run() {  # trains and processes one seed; returns 1 when the run failed the rule
   local v=$1 s=$2
-  local run="$ROOT/$v/seed$s" sel="$ROOT/sel_${v}_seed$s.json" dest="$STAGE/$v/seed$s"
+  local run="$ROOT/$v/seed$s" sel="$STAGE/log/sel_${v}_seed$s.json" dest="$STAGE/$v/seed$s"
   local extra=(--set crossing=true --set curriculum=light:0.24 --set snapshot_every=10 --set snapshot_from=0.6)
   case $v in dmps*) extra+=(--set dmps_horizon=20 --set safety_tolerance=0.05) ;; esac
   local t0
@@ -57,7 +59,7 @@ one_run() {  # trains and processes one seed; returns 1 when the run failed the 
   local rule
   rule=$($PY scripts/failed_runs.py "$run")
   echo "$(date -u +%H:%M) $rule"
-  echo "$rule" >> "$ROOT/rule.txt"
+  echo "$rule" >> "$STAGE/log/rule.txt"
   case $rule in *FAILED*) return 1 ;; esac
   if [ ! -f "$sel" ]; then
     t0=$(date +%s)
