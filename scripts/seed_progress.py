@@ -35,7 +35,7 @@ def main() -> None:
     opt = parser.parse_args()
     rules = rule_lines(opt.stage)
     print(
-        "| variant | seed | rule | shipped iterate | min to chosen | min to end | collisions % | vehicle-robot "
+        "| variant | seed | rule | chosen iterate | min to chosen | min to end | collisions % | vehicle-robot "
         "| vehicle-vehicle | robot-robot | success % | delay s |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
