@@ -183,7 +183,7 @@ def paper_claims(results: dict) -> list[dict]:
     ``evidence`` says how far the seeds bear the verdict out, where per-seed values are there (else
     None): a comparison gives the difference of the means and the two-sided Welch t-test over the
     training seeds (``welch``; for "lowest" or "highest", against the nearest rival), a threshold the
-    95% t interval of the mean. With three seeds a side these are a guide to the noise; the verdict
+    95% t interval of the mean. With a handful of seeds a side these are a guide to the noise; the verdict
     stays the one on the means."""
     mean = {v: {k: r[k]["mean"] for k in METRIC_KEYS} for v, r in results.items()}
     methods = [v for v in PAPER_TABLE1 if v in mean]
@@ -393,7 +393,8 @@ def write_tables(results: dict, out: Path) -> list[Path]:
                 "Each verdict is on the means, as the issue states them. Beside it, how far the seeds bear it",
                 "out: Welch's two-sided t-test between the training seeds of the two methods (for 'lowest' or",
                 "'highest', against the nearest rival), or the 95% t interval of the mean for a threshold. With",
-                "three seeds a side a p-value near 1 means the seeds cannot tell the two apart.",
+                f"{'/'.join(str(n) for n in sorted(n_seeds))} seeds a side a p-value near 1 means the seeds cannot",
+                "tell the two apart.",
             ]
             lines += per_seed_lines(rows)
         (out / f"{name}.md").write_text("\n".join(lines) + "\n")
