@@ -1,14 +1,13 @@
 #!/usr/bin/env bash
 # Puts the five-seed matrix of the twenty-ninth session's plan (docs/RESULTS.md) together in one folder, for
 # scripts/ship_models.sh: every variant's shipped seeds (dmps_verify/models/V/seedK) and its staged new seeds
-# (docs/results/m25x/V/seedK, with config.json from the run under runs/m25x where this machine has it).
+# (docs/results/m25x/V/seedK), each seed's files as scripts/ship_models.sh copies them.
 # Refuses unless every variant has exactly TARGET seeds (default 5): the plan adds no sixth and drops none.
-#   OUT (default runs/five), STAGE (default docs/results/m25x), ROOT (default runs/m25x), TARGET (default 5).
+#   OUT (default runs/five), STAGE (default docs/results/m25x), TARGET (default 5).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-runs/five}
 STAGE=${STAGE:-docs/results/m25x}
-ROOT=${ROOT:-runs/m25x}
 TARGET=${TARGET:-5}
 SHIPPED=dmps_verify/models
 VARIANTS=$(.venv/bin/python -c "from controllers.variants import VARIANTS; print(' '.join(VARIANTS))")
@@ -39,9 +38,6 @@ for v in $VARIANTS; do
     for f in "$run"/config.json "$run"/eval_*.json; do
       if [ -f "$f" ]; then cp "$f" "$OUT/$v/$k"/; fi
     done
-    if [ ! -f "$OUT/$v/$k/config.json" ] && [ -f "$ROOT/$v/$k/config.json" ]; then
-      cp "$ROOT/$v/$k/config.json" "$OUT/$v/$k"/
-    fi
     echo "assembled $OUT/$v/$k from $run"
   done
 done
