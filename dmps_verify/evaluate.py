@@ -365,10 +365,9 @@ def write_tables(results: dict, out: Path) -> list[Path]:
                 p = paper[v].get(k)
                 cells.append("-" if p is None else f"{p:g}")
             lines.append(f"| {v} | " + " | ".join(cells) + " |")
-        n_seeds = {len(r["seeds"]) for r in rows.values()}
-        n_eps = {r["episodes"] for r in rows.values()}
-        lines += ["", f"Mean +- std over {'/'.join(map(str, sorted(n_seeds)))} training seeds, "
-                  f"{'/'.join(map(str, sorted(n_eps)))} dense episodes per seed."]
+        n_seeds = "/".join(map(str, sorted({len(r["seeds"]) for r in rows.values()})))
+        n_eps = "/".join(map(str, sorted({r["episodes"] for r in rows.values()})))
+        lines += ["", f"Mean +- std over {n_seeds} training seeds, {n_eps} dense episodes per seed."]
         if name == "table1":
             claims = paper_claims(results)
             (out / "claims.json").write_text(json.dumps(claims, indent=2) + "\n")
@@ -394,8 +393,7 @@ def write_tables(results: dict, out: Path) -> list[Path]:
                 "Each verdict is on the means, as the issue states them. Beside it, how far the seeds bear it",
                 "out: Welch's two-sided t-test between the training seeds of the two methods (for 'lowest' or",
                 "'highest', against the nearest rival), or the 95% t interval of the mean for a threshold. With",
-                f"{'/'.join(str(n) for n in sorted(n_seeds))} seeds a side a p-value near 1 means the seeds"
-                " cannot tell the two apart.",
+                f"{n_seeds} seeds a side a p-value near 1 means the seeds cannot tell the two apart.",
             ]
             lines += per_seed_lines(rows)
         (out / f"{name}.md").write_text("\n".join(lines) + "\n")
