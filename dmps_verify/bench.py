@@ -7,6 +7,7 @@ since the vectorised step computes them all).
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -431,6 +432,51 @@ def projected_minutes(stages: list[tuple[str, float]], steps: int, rates: dict[s
     return total / 60
 
 
+def shipped_trainer(variant: str, models_root, out_dir) -> tuple:
+    """``(trainer, stages, seed folder)``: a ``Trainer`` with the recorded settings and weights of the variant's
+    first shipped seed, writing to ``out_dir``, its curriculum stages, and the seed's folder."""
+    import dataclasses
+
+    from dmps_verify.policies import load_policy, shipped_seeds
+    from dmps_verify.train import Trainer, curriculum_stages
+
+    seeds = shipped_seeds(variant, models_root)
+    if not seeds:
+        raise FileNotFoundError(f"no shipped {variant} checkpoint under {models_root / variant}")
+    policy = load_policy(seeds[0])
+    tr = Trainer(dataclasses.replace(policy.args, out=str(out_dir)))
+    tr.agents.load_state_dict(policy.agents.state_dict())
+    return tr, curriculum_stages(tr.args.curriculum, tr.args.density), seeds[0]
+
+
+def place_in_stage(tr, stages: list[tuple[str, float]], index: int) -> None:
+    """Puts the trainer's budget in the middle of curriculum stage ``index`` and restarts every scene."""
+    density, end = stages[index]
+    start = stages[index - 1][1] if index > 0 else 0.0
+    tr.agent_steps = int((start + end) / 2 * tr.args.steps)
+    if tr.density_now() != density:
+        raise RuntimeError(f"{tr.args.variant}: stage {density} not reached at {tr.agent_steps} agent-steps")
+    tr.reset_all()
+
+
+def staggered_warmup(tr, warmup: int, done: Callable[[int, float], None] | None = None) -> None:
+    """``warmup`` untimed training iterations; before iteration j > 0, every scene i with i mod ``warmup`` = j
+    restarts, so that the scenes are at every point of their episodes afterwards (``bench_train``).
+    ``done(j, seconds)`` is called after each."""
+    for i in range(warmup):
+        if i > 0:
+            for j in range(i, tr.args.num_envs, warmup):
+                tr.obs = tr.restart_scene(j)
+        t0 = time.perf_counter()
+        tr.update(tr.rollout())
+        if done:
+            done(i, time.perf_counter() - t0)
+
+
+def _say_iteration(say: Callable[[str], None], label: str, total: int, i: int, seconds: float) -> None:
+    say(f"{label}: iteration {i + 1}/{total} {seconds:.1f} s")
+
+
 def bench_train(
     variants: list[str],
     iterations: int = 4,
@@ -455,53 +501,36 @@ def bench_train(
 
     The light stage is timed with the trained weights, which keep more agents on the road than the
     early policy that trains there, so its rate is on the slow side (docs/BENCHMARKS.md)."""
-    import dataclasses
     import tempfile
 
-    from dmps_verify.policies import MODELS_DIR, load_policy, shipped_seeds
-    from dmps_verify.train import Trainer, curriculum_stages
+    from dmps_verify.policies import MODELS_DIR
 
     root = MODELS_DIR if models_root is None else models_root
     say = progress or (lambda msg: None)
     out: dict = {}
     for variant in variants:
-        seeds = shipped_seeds(variant, root)
-        if not seeds:
-            raise FileNotFoundError(f"no shipped {variant} checkpoint under {root / variant}")
-        policy = load_policy(seeds[0])
         with tempfile.TemporaryDirectory() as tmp:
-            args = dataclasses.replace(policy.args, out=tmp)
-            tr = Trainer(args)
-            tr.agents.load_state_dict(policy.agents.state_dict())
-            stages = curriculum_stages(args.curriculum, args.density)
+            tr, stages, seed = shipped_trainer(variant, root, tmp)
+            args = tr.args
             rates, per_iter = {}, {}
-            start = 0.0
-            for density, end in stages:
-                tr.agent_steps = int((start + end) / 2 * args.steps)
-                if tr.density_now() != density:
-                    raise RuntimeError(f"{variant}: stage {density} not reached at {tr.agent_steps} agent-steps")
-                tr.reset_all()
+            for index, (density, _) in enumerate(stages):
+                place_in_stage(tr, stages, index)
+                said = functools.partial(_say_iteration, say, f"{variant} {density}", warmup + iterations)
+                staggered_warmup(tr, warmup, said)
                 times = []
-                for i in range(warmup + iterations):
-                    if 0 < i < warmup:  # staggered starts: scene j restarts before warm-up iteration j mod warmup
-                        for j in range(i, args.num_envs, warmup):
-                            tr.obs = tr.restart_scene(j)
+                for i in range(warmup, warmup + iterations):
                     t0 = time.perf_counter()
                     before = tr.agent_steps
                     tr.update(tr.rollout())
-                    if i >= warmup:
-                        times.append(time.perf_counter() - t0)
-                    say(
-                        f"{variant} {density}: iteration {i + 1}/{warmup + iterations} {time.perf_counter() - t0:.1f} s"
-                    )
+                    times.append(time.perf_counter() - t0)
+                    said(i, times[-1])
                 step = tr.agent_steps - before
                 per_iter[density] = statistics.median(times)
                 rates[density] = step / per_iter[density]
-                start = end
-        history = json.loads((seeds[0] / "final.json").read_text())["info"]["history"]
+        history = json.loads((seed / "final.json").read_text())["info"]["history"]
         as_trained = stage_rates_from_history(history)
         out[variant] = {
-            "seed": seeds[0].name,
+            "seed": seed.name,
             "steps": args.steps,
             "num_envs": args.num_envs,
             "stages": [list(s) for s in stages],

@@ -13,7 +13,6 @@ update seconds and the share of all of them spent in the forward tanh calls, and
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import re
 import tempfile
 import time
@@ -48,6 +47,22 @@ def tanh_timings(rows: int = 1600, width: int = 128, repeats: int = 2000) -> lis
     return out
 
 
+def profiled_iterations(tr, iterations: int) -> tuple[str, float]:
+    """Runs ``iterations`` training iterations under pyinstrument; returns the call tree and its seconds."""
+    from pyinstrument import Profiler
+
+    prof = Profiler(interval=0.002)
+    prof.start()
+    for _ in range(iterations):
+        t0 = time.perf_counter()
+        r = tr.rollout()
+        t1 = time.perf_counter()
+        tr.update(r)
+        print(f"rollout {t1 - t0:.2f} s, update {time.perf_counter() - t1:.2f} s", flush=True)
+    prof.stop()
+    return prof.output_text(unicode=False, color=False, show_all=True), prof.last_session.duration
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--variant", default="dmps")
@@ -57,40 +72,17 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args()
 
-    from pyinstrument import Profiler
-
-    from dmps_verify.bench import cpu_model
-    from dmps_verify.policies import MODELS_DIR, load_policy, shipped_seeds
-    from dmps_verify.train import Trainer, curriculum_stages
+    from dmps_verify.bench import cpu_model, place_in_stage, shipped_trainer, staggered_warmup
+    from dmps_verify.policies import MODELS_DIR
 
     torch.set_num_threads(1)
-    policy = load_policy(shipped_seeds(a.variant, MODELS_DIR)[0])
-    tmp = tempfile.mkdtemp()
-    args = dataclasses.replace(policy.args, out=tmp)
-    tr = Trainer(args)
-    tr.agents.load_state_dict(policy.agents.state_dict())
-    stages = curriculum_stages(args.curriculum, args.density)
-    start = stages[a.stage - 1][1] if a.stage > 0 else 0.0
-    tr.agent_steps = int((start + stages[a.stage][1]) / 2 * args.steps)
-    tr.reset_all()
-    for i in range(a.warmup):
-        if i > 0:
-            for j in range(i, args.num_envs, a.warmup):
-                tr.obs = tr.restart_scene(j)
-        tr.update(tr.rollout())
-    prof = Profiler(interval=0.002)
-    prof.start()
-    for _ in range(a.iterations):
-        t0 = time.perf_counter()
-        r = tr.rollout()
-        t1 = time.perf_counter()
-        tr.update(r)
-        print(f"rollout {t1 - t0:.2f} s, update {time.perf_counter() - t1:.2f} s", flush=True)
-    prof.stop()
-    text = prof.output_text(unicode=False, color=False, show_all=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        tr, stages, _ = shipped_trainer(a.variant, MODELS_DIR, tmp)
+        place_in_stage(tr, stages, a.stage)
+        staggered_warmup(tr, a.warmup)
+        text, total = profiled_iterations(tr, a.iterations)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(text)
-    total = prof.last_session.duration
     tanh = sum(float(m.group(1)) for m in re.finditer(r"(\d+\.\d+) _VariableFunctionsClass\.tanh ", text))
     print(
         f"{a.variant}, stage {tr.density_now()}, {cpu_model()}: {total:.1f} s profiled, forward tanh {tanh:.2f} s "
