@@ -82,19 +82,19 @@ def _tanh_via_sigmoid(x: torch.Tensor, out: torch.Tensor | None = None) -> torch
     return 2.0 * torch.sigmoid(2.0 * x) - 1.0
 
 
+_ORIGINAL = {"tanh": torch.tanh, "Tanh.forward": torch.nn.Tanh.forward}
+
+
 def _use_tanh_via_sigmoid(on: bool) -> None:
     """Patches the sigmoid form into ``torch.tanh`` and ``nn.Tanh`` (on) or puts the originals back (off)."""
-    from torch import nn
-
     torch.tanh = _tanh_via_sigmoid if on else _ORIGINAL["tanh"]
-    nn.Tanh.forward = (lambda self, x: _tanh_via_sigmoid(x)) if on else _ORIGINAL["Tanh.forward"]
+    torch.nn.Tanh.forward = (lambda self, x: _tanh_via_sigmoid(x)) if on else _ORIGINAL["Tanh.forward"]
 
 
 def _use_two_threads(on: bool) -> None:
     torch.set_num_threads(2 if on else 1)
 
 
-_ORIGINAL = {"tanh": torch.tanh, "Tanh.forward": torch.nn.Tanh.forward}
 AB_SWITCHES = {
     "tanh": ("torch.tanh", "2 sigmoid(2x) - 1", _use_tanh_via_sigmoid),
     "threads": ("one thread", "two threads", _use_two_threads),
