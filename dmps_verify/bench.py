@@ -488,7 +488,7 @@ def bench_train(
 
     For each variant the trainer is built from the recorded settings of its first shipped seed and
     starts from that seed's weights, so the scenes play out as they do late in a run (trained agents
-    drive, stop and finish; a fresh policy's scenes are cheaper). For each curriculum density the
+    drive, stop and finish). For each curriculum density the
     budget is placed in the middle of its stage; ``warmup`` iterations are run untimed, then
     ``iterations`` timed. Scenes that all start together make an iteration's cost follow their
     episodes (the busiest in mid-episode: 10 to 19 s an iteration for AM-MAPPO), where a long run's
@@ -499,8 +499,10 @@ def bench_train(
     counted; they take well under a second each). The seed's own log gives ``as_trained`` rates,
     under whatever else ran on the machine then.
 
-    The light stage is timed with the trained weights, which keep more agents on the road than the
-    early policy that trains there, so its rate is on the slow side (docs/BENCHMARKS.md)."""
+    The light stage is timed with the trained weights, not the early policy that trains there. Paired
+    against a fresh run's first iterations (``scripts/fresh_vs_bench.py``) the fresh ones took 0.95 of
+    these for vanilla MAPPO, 1.04 for DMPS-MAPPO and 1.07-1.13 for dmps-no-grad, whose fixed push keeps
+    a fresh run's agents on the road (docs/BENCHMARKS.md), so the light rate can err either way."""
     import tempfile
 
     from dmps_verify.policies import MODELS_DIR
