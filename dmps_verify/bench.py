@@ -501,8 +501,9 @@ def bench_train(
 
     The light stage is timed with the trained weights, not the early policy that trains there. Paired
     against a fresh run's first iterations (``scripts/fresh_vs_bench.py``) the fresh ones took 0.95 of
-    these for vanilla MAPPO, 1.04 for DMPS-MAPPO and 1.07-1.13 for dmps-no-grad, whose fixed push keeps
-    a fresh run's agents on the road (docs/BENCHMARKS.md), so the light rate can err either way."""
+    these for vanilla MAPPO, 1.04 for DMPS-MAPPO and 1.07-1.13 for dmps-no-grad, whose fresh run kept
+    about 345 agents on the road against the trained weights' 175-223 (docs/BENCHMARKS.md). So the light
+    rate can err either way."""
     import tempfile
 
     from dmps_verify.policies import MODELS_DIR
