@@ -1278,6 +1278,24 @@ class Trainer:
         late = self.agent_steps >= a.snapshot_from * a.steps
         return a.snapshot_every > 0 and late and self.iteration % a.snapshot_every == 0
 
+    def record_iteration(self, roll: Rollout, stats: dict) -> dict:
+        """The history row of the iteration just run; appends it, runs the freeze guard and starts the next
+        iteration's episode counts."""
+        row = {
+            "iteration": self.iteration,
+            "agent_steps": self.agent_steps,
+            "wall_s": round(self.wall_s, 2),
+            "density": self.density_now(),
+            "fallback": self.falling_back,
+            **episode_rates(self.episode_stats),
+            "step_reward": float(torch.stack(roll.reward)[torch.stack(roll.acted)].mean()),
+            **stats,
+        }
+        self.history.append(row)
+        self.update_guard()
+        self.episode_stats = new_episode_stats()
+        return row
+
     def save_final(self) -> None:
         """``final``: the weights to ship, the running mean where ``average_from`` is set (and the raw
         last weights as ``last``), else the last weights."""
@@ -1363,6 +1381,13 @@ def resume_mismatch(args: TrainArgs, recorded: dict) -> list[str]:
     ]
 
 
+def write_scalars(writer, row: dict, step: int) -> None:
+    """A history row's finite numbers as TensorBoard scalars at ``step`` agent-steps."""
+    for k, v in row.items():
+        if isinstance(v, (int, float)) and k != "iteration" and math.isfinite(v):
+            writer.add_scalar(k, v, step)
+
+
 def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None] | None = None) -> Trainer:
     """Trains until ``args.steps`` agent-steps; checkpoints every few iterations and at the end."""
     out = Path(args.out)
@@ -1387,23 +1412,9 @@ def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None
         tr.iteration += 1
         tr.accumulate_average()
         tr.wall_s += time.perf_counter() - t0
-        row = {
-            "iteration": tr.iteration,
-            "agent_steps": tr.agent_steps,
-            "wall_s": round(tr.wall_s, 2),
-            "density": tr.density_now(),
-            "fallback": tr.falling_back,
-            **episode_rates(tr.episode_stats),
-            "step_reward": float(torch.stack(roll.reward)[torch.stack(roll.acted)].mean()),
-            **stats,
-        }
-        tr.history.append(row)
-        tr.update_guard()
-        tr.episode_stats = new_episode_stats()
+        row = tr.record_iteration(roll, stats)
         if writer is not None:
-            for k, v in row.items():
-                if isinstance(v, (int, float)) and k != "iteration" and math.isfinite(v):
-                    writer.add_scalar(k, v, tr.agent_steps)
+            write_scalars(writer, row, tr.agent_steps)
         if progress:
             progress(row)
         if tr.iteration % args.checkpoint_every == 0:

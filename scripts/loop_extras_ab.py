@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import tempfile
 import time
@@ -27,7 +26,7 @@ from pathlib import Path
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
-from dmps_verify.train import TrainArgs, Trainer, episode_rates, new_episode_stats
+from dmps_verify.train import TrainArgs, Trainer, write_scalars
 
 
 def counted_part(tr: Trainer):
@@ -42,22 +41,8 @@ def counted_part(tr: Trainer):
 
 def bookkeeping(tr: Trainer, roll, stats: dict, writer: SummaryWriter) -> None:
     """What ``train()`` does between iterations."""
-    row = {
-        "iteration": tr.iteration,
-        "agent_steps": tr.agent_steps,
-        "wall_s": round(tr.wall_s, 2),
-        "density": tr.density_now(),
-        "fallback": tr.falling_back,
-        **episode_rates(tr.episode_stats),
-        "step_reward": float(torch.stack(roll.reward)[torch.stack(roll.acted)].mean()),
-        **stats,
-    }
-    tr.history.append(row)
-    tr.update_guard()
-    tr.episode_stats = new_episode_stats()
-    for k, v in row.items():
-        if isinstance(v, (int, float)) and k != "iteration" and math.isfinite(v):
-            writer.add_scalar(k, v, tr.agent_steps)
+    tr.record_iteration(roll, stats)
+    write_scalars(writer, tr.history[-1], tr.agent_steps)
     if tr.iteration % tr.args.checkpoint_every == 0:
         tr.save()
 
