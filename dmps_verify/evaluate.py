@@ -20,6 +20,7 @@ from pathlib import Path
 
 from dmps_verify.policies import MODELS_DIR, load_policy, shipped_seeds
 from dmps_verify.simulate import run_episodes, scenarios_for
+from sim.metrics import rate
 
 EVAL_SEED0 = 10_000_000
 """Evaluation scenarios are drawn from seeds the trainer never uses (it uses seed * 1e6 + k)."""
@@ -39,6 +40,7 @@ METRIC_KEYS = (
     "collision_rate",
     "vr_collision_rate",
     "success_rate",
+    "timeout_rate",
     "avg_delay_s",
     "energy_kwh_per_100km",
     "jerk_rms_mps3",
@@ -49,10 +51,24 @@ LABELS = {
     "vv_collision_rate": "vehicle-vehicle %",
     "rr_collision_rate": "robot-robot %",
     "success_rate": "success %",
+    "timeout_rate": "time out %",
     "avg_delay_s": "delay s",
     "energy_kwh_per_100km": "energy kWh/100km",
     "jerk_rms_mps3": "jerk RMS m/s^3",
 }
+
+
+def timeout_rate(metrics: dict) -> dict:
+    """The spawned agents still on the road at the episode limit, as a rate with its count and 95% interval.
+
+    Every spawned agent ends in exactly one state (finished, collided, off the road, or still driving when
+    the 45 s run out), so this is what the other three counts leave. The average delay counts only the
+    agents that finish; this rate says how many did not finish without colliding or leaving the road."""
+    spawned = metrics["agents_spawned"]
+    ended = sum(metrics[k]["count"] for k in ("success_rate", "collision_rate", "offroad_rate"))
+    if not 0 <= ended <= spawned:
+        raise ValueError(f"outcome counts {ended} do not fit within the {spawned} agents spawned")
+    return rate(spawned - ended, spawned)
 
 
 def _aggregate(per_seed: list[dict]) -> dict:
@@ -139,7 +155,7 @@ def evaluate(
                 policy = load_policy(folder)
                 metrics = run_episodes(scenarios, policy, policy.cfg, batch_size=batch_size).metrics
                 cache.write_text(json.dumps({"key": key, "metrics": metrics}, indent=1) + "\n")
-            per_seed.append(metrics)
+            per_seed.append({**metrics, "timeout_rate": timeout_rate(metrics)})
             history.append(final["info"]["history"])
         results[variant] = {
             **_aggregate(per_seed),
@@ -292,7 +308,14 @@ def paper_claims(results: dict) -> list[dict]:
     return claims
 
 
-COUNTED = ("collision_rate", "vr_collision_rate", "vv_collision_rate", "rr_collision_rate", "success_rate")
+COUNTED = (
+    "collision_rate",
+    "vr_collision_rate",
+    "vv_collision_rate",
+    "rr_collision_rate",
+    "success_rate",
+    "timeout_rate",
+)
 """The rates that each seed's table row gives with their count and 95% interval (DESIGN.md section 5)."""
 
 
@@ -309,7 +332,8 @@ def per_seed_lines(rows: dict) -> list[str]:
 
     lines = [
         "",
-        "Per training seed: percent (count / agents; 95% interval), delay over the agents that finished:",
+        "Per training seed: percent (count / agents; 95% interval), delay over the agents that finished. Time out:",
+        "the spawned agents still driving at the 45 s limit, so neither finished nor counted in the delay:",
         "",
         "| method | seed | " + " | ".join(LABELS.get(k, k) for k in COUNTED) + " | delay s |",
         "|" + "---|" * (3 + len(COUNTED)),
@@ -335,6 +359,7 @@ def write_tables(results: dict, out: Path) -> list[Path]:
                 "collision_rate",
                 "vr_collision_rate",
                 "success_rate",
+                "timeout_rate",
                 "avg_delay_s",
                 "energy_kwh_per_100km",
                 "jerk_rms_mps3",
@@ -394,6 +419,9 @@ def write_tables(results: dict, out: Path) -> list[Path]:
                 "out: Welch's two-sided t-test between the training seeds of the two methods (for 'lowest' or",
                 "'highest', against the nearest rival), or the 95% t interval of the mean for a threshold. With",
                 f"{n_seeds} seeds a side a p-value near 1 means the seeds cannot tell the two apart.",
+                "",
+                "The delay (DESIGN.md section 5) is over the agents that finish. An agent still driving at the",
+                "45 s limit adds nothing to it; the time out column counts those agents (of those spawned).",
             ]
             lines += per_seed_lines(rows)
         (out / f"{name}.md").write_text("\n".join(lines) + "\n")

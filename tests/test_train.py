@@ -112,6 +112,8 @@ def test_evaluate_writes_tables_and_plots(tmp_path, monkeypatch):
     assert counted["ci95"][0] <= counted["value"] <= counted["ci95"][1]
     assert f"({counted['count']}/{counted['of']}; " in (res / "table1.md").read_text()
     assert "| dmps-no-grad | seed0 |" in (res / "table1.md").read_text()
+    assert "timeout_rate" in t1["dmps"]["per_seed_counts"]["seed0"]
+    assert "time out %" in (res / "table1.md").read_text()
     t2 = json.loads((res / "table2.json").read_text())
     assert set(t2) == {"dmps", "dmps-no-grad"}
     for fig in (
@@ -185,6 +187,37 @@ def test_closing_cost_counts_only_what_the_agent_moves_towards():
     assert torch.equal(held, held_c) and torch.equal(valid, valid_c)  # the same samples
     assert (closing <= plain + 1e-6).all()
     assert plain.max() > 0 and (closing < plain - 1e-6).any()
+
+
+def test_timeout_rate_is_what_the_other_outcomes_leave_of_the_spawned_agents():
+    from dmps_verify.evaluate import timeout_rate
+    from sim.metrics import rate
+
+    metrics = {
+        "agents_spawned": 90,
+        "success_rate": rate(60, 100),  # of every agent; the 10 that never entered are failures, not time-outs
+        "collision_rate": rate(7, 90),
+        "offroad_rate": rate(3, 90),
+    }
+    t = timeout_rate(metrics)
+    assert (t["count"], t["of"]) == (20, 90)
+    assert t["ci95"][0] < t["value"] < t["ci95"][1]
+    with pytest.raises(ValueError, match="do not fit"):
+        timeout_rate({**metrics, "success_rate": rate(85, 100)})
+
+
+def test_timeout_rate_counts_the_agents_still_driving_when_the_episode_ends():
+    from dmps_verify.evaluate import timeout_rate
+    from dmps_verify.simulate import make_controller, run_episodes, scenarios_for
+    from sim.config import SimConfig
+
+    cfg = SimConfig(lidar_beams=0)
+    res = run_episodes(scenarios_for("dense", 4, 3), make_controller("scripted", cfg), cfg)
+    o = res.outcomes
+    driving = o.spawned & ~o.finished & ~o.collided & ~o.offroad
+    t = timeout_rate(res.metrics)
+    assert t["count"] == int(driving.sum()) and t["of"] == int(o.spawned.sum())
+    assert t["count"] > 0  # the scripted baseline leaves agents on the road in dense traffic
 
 
 def test_paper_claims_are_decided_on_the_means():
