@@ -1278,6 +1278,18 @@ class Trainer:
         late = self.agent_steps >= a.snapshot_from * a.steps
         return a.snapshot_every > 0 and late and self.iteration % a.snapshot_every == 0
 
+    def run_iteration(self) -> tuple[Rollout, dict, float]:
+        """One training iteration, the part counted in ``wall_s``: a rollout, its update and the running mean
+        of the weights. Returns the rollout, the update's statistics and the seconds it took."""
+        t0 = time.perf_counter()
+        roll = self.rollout()
+        stats = self.update(roll)
+        self.iteration += 1
+        self.accumulate_average()
+        seconds = time.perf_counter() - t0
+        self.wall_s += seconds
+        return roll, stats, seconds
+
     def record_iteration(self, roll: Rollout, stats: dict) -> dict:
         """The history row of the iteration just run; appends it, runs the freeze guard and starts the next
         iteration's episode counts."""
@@ -1406,12 +1418,7 @@ def train(args: TrainArgs, resume: bool = False, progress: Callable[[dict], None
     if tr.obs is None:  # a new run, or one resumed from a checkpoint without its scenes
         tr.reset_all()
     while tr.agent_steps < args.steps:
-        t0 = time.perf_counter()
-        roll = tr.rollout()
-        stats = tr.update(roll)
-        tr.iteration += 1
-        tr.accumulate_average()
-        tr.wall_s += time.perf_counter() - t0
+        roll, stats, _ = tr.run_iteration()
         row = tr.record_iteration(roll, stats)
         if writer is not None:
             write_scalars(writer, row, tr.agent_steps)

@@ -3,7 +3,7 @@
 Two fresh trainers of one recipe with the same settings and seed, so they play out the same work iteration by
 iteration, take turns:
 
-- **bare**: ``rollout()``, ``update()`` and ``accumulate_average()``, the part ``train()`` counts in ``wall_s``;
+- **bare**: ``Trainer.run_iteration()``, the part ``train()`` counts in ``wall_s``;
 - **loop**: the same, followed by what ``train()`` does between iterations: the history row, the freeze guard,
   the TensorBoard scalars and a checkpoint every ``checkpoint_every`` iterations.
 
@@ -20,7 +20,6 @@ import argparse
 import json
 import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import torch
@@ -29,20 +28,9 @@ from torch.utils.tensorboard import SummaryWriter
 from dmps_verify.train import TrainArgs, Trainer, write_scalars
 
 
-def counted_part(tr: Trainer):
-    """One iteration as ``train()`` counts it; returns ``(seconds, rollout, update stats)``."""
-    t0 = time.perf_counter()
-    roll = tr.rollout()
-    stats = tr.update(roll)
-    tr.iteration += 1
-    tr.accumulate_average()
-    return time.perf_counter() - t0, roll, stats
-
-
 def bookkeeping(tr: Trainer, roll, stats: dict, writer: SummaryWriter) -> None:
     """What ``train()`` does between iterations."""
-    tr.record_iteration(roll, stats)
-    write_scalars(writer, tr.history[-1], tr.agent_steps)
+    write_scalars(writer, tr.record_iteration(roll, stats), tr.agent_steps)
     if tr.iteration % tr.args.checkpoint_every == 0:
         tr.save()
 
@@ -61,10 +49,9 @@ def main() -> None:
         loop.reset_all()
         writer = SummaryWriter(f"{loop_dir}/tb")
         for i in range(args.pairs):
-            times["bare"].append(counted_part(bare)[0])
-            seconds, roll, stats = counted_part(loop)
+            times["bare"].append(bare.run_iteration()[2])
+            roll, stats, seconds = loop.run_iteration()
             times["loop"].append(seconds)
-            loop.wall_s += seconds
             bookkeeping(loop, roll, stats, writer)
             print(f"pair {i}: bare {times['bare'][-1]:.2f} s, loop {times['loop'][-1]:.2f} s", flush=True)
         writer.close()
