@@ -36,8 +36,23 @@ source scripts/pipeline_lib.sh
 
 passing() { find "$STAGE/$1" -maxdepth 2 -name eval_dense_200.json 2>/dev/null | wc -l; }
 
+# STOP_TRAIN names the HH:MM (UTC) within 12 hours either side of the script's start, so that a stop past
+# midnight (started 23:00, STOP_TRAIN=00:30) is tomorrow's and one that has just gone by (started 22:44,
+# STOP_TRAIN=22:15) is today's.
+STOP_EPOCH=
+if [ -n "$STOP_TRAIN" ]; then
+  if ! [[ "$STOP_TRAIN" =~ ^([01][0-9]|2[0-3]):[0-5][0-9]$ ]]; then
+    echo "two_thread_matrix: STOP_TRAIN must be HH:MM (UTC), got '$STOP_TRAIN'" >&2
+    exit 2
+  fi
+  now=$(date -u +%s)
+  STOP_EPOCH=$(date -u -d "$(date -u +%F) $STOP_TRAIN" +%s)
+  if ((STOP_EPOCH - now < -43200)); then STOP_EPOCH=$((STOP_EPOCH + 86400)); fi
+  if ((STOP_EPOCH - now > 43200)); then STOP_EPOCH=$((STOP_EPOCH - 86400)); fi
+fi
+
 too_late() {  # true when STOP_TRAIN is set and has passed (a run that still has to train is not started)
-  [ -n "$STOP_TRAIN" ] && [ "$(date -u +%H%M)" -ge "${STOP_TRAIN/:/}" ]
+  [ -n "$STOP_EPOCH" ] && [ "$(date -u +%s)" -ge "$STOP_EPOCH" ]
 }
 
 for ((round = 1; round <= TARGET; round++)); do
