@@ -1,4 +1,4 @@
-"""The scripts that choose and copy the iterates to ship (scripts/take_iterate.py, scripts/failed_runs.py)."""
+"""The scripts that choose, copy and time the iterates to ship (take_iterate.py, failed_runs.py, matrix_times.py)."""
 
 import json
 import subprocess
@@ -53,3 +53,30 @@ def test_failed_runs_flags_a_class_under_the_floor_over_the_last_iterations(tmp_
     out = script("failed_runs.py", write("a", early_freeze), write("b", late_freeze)).stdout.splitlines()
     assert out[0].endswith("ok; last 20 iterations: vehicles 60.0%, robots 70.0%")  # recovered in time
     assert "FAILED (robots under 10%)" in out[1]
+
+
+def test_matrix_times_counts_only_evaluated_seeds_and_flags_those_over_the_budget(tmp_path):
+    stage = tmp_path / "stage"
+    (stage / "log").mkdir(parents=True)
+
+    def seed(variant, k, wall_s, evaluated=True):
+        f = stage / variant / f"seed{k}"
+        f.mkdir(parents=True)
+        (f / "final.json").write_text(json.dumps({"info": {"wall_s": wall_s}}))
+        if evaluated:
+            (f / "eval_dense_200.json").write_text("{}")
+
+    seed("dmps", 10, 46.5 * 60)  # numeric order puts seed 10 after seed 2
+    seed("dmps", 2, 20.0 * 60)
+    seed("am", 0, 44.9 * 60)
+    seed("am", 1, 50.0 * 60, evaluated=False)  # trained but not evaluated: not counted
+    (stage / "log" / "imported_times.tsv").write_text("step\tvariant\tseed\tseconds\ntrain\tdmps\t2\t1500\n")
+    (stage / "log" / "times.tsv").write_text("train\tdmps\t10\t3000\nselect\tdmps\t10\t400\n")
+    done = script("matrix_times.py", "--stage", str(stage))
+    assert done.returncode == 0, done.stderr
+    rows = {line.split(" | ")[0].strip("| "): line for line in done.stdout.splitlines() if line.startswith("| ")}
+    assert rows["dmps"] == "| dmps | seed 2 20.0 (25.0), seed 10 46.5 (50.0) | 46.5 | 10 |"
+    assert rows["am"] == "| am | seed 0 44.9 (-) | 44.9 | none |"
+    assert rows["vanilla"] == "| vanilla | none staged | - | - |"
+    assert "3 seeds staged; minutes to the chosen iterate 20.0-46.5; 1 over 45." in done.stdout
+    assert script("matrix_times.py", "--stage", str(tmp_path / "nothing")).returncode == 2
