@@ -10,11 +10,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from controllers.variants import VARIANTS  # noqa: E402
+from controllers.variants import VARIANTS
 
 
 def train_seconds(log: Path) -> dict[tuple[str, str], float]:
