@@ -1,9 +1,14 @@
-"""The scripts that choose, copy and time the iterates to ship (take_iterate.py, failed_runs.py, matrix_times.py)."""
+"""The scripts that choose, copy and time the iterates to ship (take_iterate.py, failed_runs.py, matrix_times.py),
+and the delay breakdown behind docs/RESULTS.md (delay_breakdown.py)."""
 
+import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
+import pytest
 
 from dmps_verify.cli import main
 from dmps_verify.policies import load_policy
@@ -80,3 +85,57 @@ def test_matrix_times_counts_only_evaluated_seeds_and_flags_those_over_the_budge
     assert rows["vanilla"] == "| vanilla | none staged | - | - |"
     assert "3 seeds staged; minutes to the chosen iterate 20.0-46.5; 1 over 45." in done.stdout
     assert script("matrix_times.py", "--stage", str(tmp_path / "nothing")).returncode == 2
+
+
+def _delay_breakdown():
+    spec = importlib.util.spec_from_file_location("delay_breakdown", ROOT / "scripts" / "delay_breakdown.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_delay_breakdown_splits_by_class_and_counts_time_outs_at_the_limit():
+    db = _delay_breakdown()
+    # A finished vehicle (delay 2 s), a finished robot (6 s), a vehicle still driving at the limit (due at 30 s,
+    # so 15 s of delay by 45 s), a robot that collided, and a vehicle that never entered.
+    a = {
+        "episode": np.array([0, 0, 0, 0, 0]),
+        "is_vehicle": np.array([True, False, True, False, True]),
+        "spawned": np.array([True, True, True, True, False]),
+        "finished": np.array([True, True, False, False, False]),
+        "collided": np.array([False, False, False, True, False]),
+        "offroad": np.array([False, False, False, False, False]),
+        "delay_s": np.array([2.0, 6.0, -31.0, -9.0, -40.0]),
+        "due_s": np.array([10.0, 20.0, 30.0, 8.0, 39.0]),
+    }
+    row = db.seed_row(a, limit_s=45.0)
+    assert row["delay_s"] == 4.0 and row["vehicle_delay_s"] == 2.0 and row["robot_delay_s"] == 6.0
+    assert row["vehicles_finished_pct"] == 50.0 and row["robots_finished_pct"] == 50.0
+    assert row["finishers_vehicle_pct"] == 50.0
+    assert row["timeout_pct"] == 25.0 and row["timeout_accrued_s"] == 15.0
+    assert row["with_timeouts_s"] == pytest.approx((2.0 + 6.0 + 15.0) / 3)
+    assert row["vehicles_timeout_pct"] == 50.0 and row["robots_timeout_pct"] == 0.0
+    assert row["vehicle_with_timeouts_s"] == pytest.approx((2.0 + 15.0) / 2) and row["robot_with_timeouts_s"] == 6.0
+    # Paired: only agents both runs finish count; runs over other agents are refused.
+    b = {**a, "finished": np.array([True, False, True, False, False]), "delay_s": np.array([5.0, 1.0, 3.0, 0, 0])}
+    assert db.paired(a, b) == (-3.0, 1)
+    with pytest.raises(RuntimeError, match="same agents"):
+        db.paired(a, {**b, "episode": np.array([0, 0, 0, 0, 1])})
+
+
+def test_delay_breakdown_due_times_line_up_with_the_outcomes_across_batches():
+    from dmps_verify.simulate import make_controller, scenarios_for
+    from sim.config import SimConfig
+
+    db = _delay_breakdown()
+    cfg = SimConfig()
+    scenarios = scenarios_for("dense", 3, 7)
+    arrays, metrics = db.agent_outcomes(scenarios, make_controller("scripted", cfg), cfg, batch_size=2)
+    fin = arrays["finished"].astype(bool)
+    assert fin.sum() == metrics["avg_delay_s"]["of"] > 0
+    assert arrays["delay_s"][fin].mean() == pytest.approx(metrics["avg_delay_s"]["value"])
+    assert (arrays["due_s"] > 0).all()
+    # Due times listed in another order than the outcomes are caught.
+    moved = {**arrays, "due_s": np.roll(arrays["due_s"], 1)}
+    with pytest.raises(RuntimeError, match="line up"):
+        db.check_alignment(moved, cfg)
