@@ -422,6 +422,8 @@ def write_tables(results: dict, out: Path) -> list[Path]:
                 "",
                 "The delay (DESIGN.md section 5) is over the agents that finish. An agent still driving at the",
                 "45 s limit adds nothing to it; the time out column counts those agents (of those spawned).",
+                "scripts/delay_breakdown.py splits the delay by class, compares methods on the agents both",
+                "bring home, and counts each time-out at the delay it had built by the limit.",
             ]
             lines += per_seed_lines(rows)
         (out / f"{name}.md").write_text("\n".join(lines) + "\n")
