@@ -8,8 +8,10 @@ Every shipped seed of each variant runs the evaluation scenarios of ``dmps-verif
 10,000,000), deterministic policy. Each seed's per-agent outcomes are kept under ``--out`` as safetensors beside
 a JSON key (checkpoint sha256, code fingerprint, episodes), so a stopped run resumes and a second process can
 take other variants. Every variant sees the same scenarios, so agent k of one run is agent k of every other:
-that is what the paired rows use. A seed's overall delay is checked against its cached ``eval_dense_N.json``
-where one is there. A diagnostic for docs/RESULTS.md: the delay the tables report is not changed by it.
+that is what the paired rows use (skipped when ``--against`` is not among ``--variants``). A seed run here has
+its overall delay compared with its cached ``eval_dense_N.json``, where there is one, and a difference is printed.
+Agents that collide or leave the road count in no delay. A diagnostic for docs/RESULTS.md: the delay the tables
+report is not changed by it.
 """
 
 from __future__ import annotations
@@ -91,7 +93,8 @@ def seed_outcomes(folder: Path, scenarios, episodes: int, out: Path, code: str) 
 
 def seed_row(a: dict, limit_s: float) -> dict:
     """One seed's figures: percent of the spawned agents (of a class, where named), delays in s. A time-out is a
-    spawned agent still driving at the limit; "with time-outs" counts each at the delay it had built by then."""
+    spawned agent still driving at the limit; "with time-outs" counts each at the delay it had built by then.
+    Agents that collided or left the road are in no delay."""
     spawned = a["spawned"].astype(bool)
     fin = a["finished"].astype(bool)
     veh = a["is_vehicle"].astype(bool)
