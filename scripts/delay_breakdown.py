@@ -71,8 +71,9 @@ def agent_outcomes(scenarios, controller, cfg, batch_size: int = 64) -> tuple[di
     return arrays, res.metrics
 
 
-def seed_outcomes(folder: Path, scenarios, episodes: int, out: Path, code: str) -> dict:
+def seed_outcomes(folder: Path, scenarios, out: Path, code: str) -> dict:
     """``FIELDS -> array`` for one shipped seed: from ``out`` when its key matches, else run and stored."""
+    episodes = len(scenarios)
     final = json.loads((folder / "final.json").read_text())
     key = {"checkpoint_sha256": final["sha256"], "code_sha256": code, "episodes": episodes, "first_seed": EVAL_SEED0}
     stem = out / f"{folder.parent.name}_{folder.name}"
@@ -153,14 +154,14 @@ def table(rows: dict[str, list[dict]], columns: dict[str, str]) -> list[str]:
     return lines
 
 
-def paired(a: dict, b: dict, which: np.ndarray | None = None) -> tuple[float, int]:
-    """Mean of (delay under ``a`` - delay under ``b``) over the agents both finish (within ``which``), and how
-    many they are."""
+def paired(a: dict, b: dict, vehicles: bool | None = None) -> tuple[float, int]:
+    """Mean of (delay under ``a`` - delay under ``b``) over the agents both finish (only the vehicles, or only the
+    robots, when ``vehicles`` is True or False), and how many they are."""
     if not (np.array_equal(a["episode"], b["episode"]) and np.array_equal(a["is_vehicle"], b["is_vehicle"])):
         raise RuntimeError("the two runs do not list the same agents; were they run on the same scenarios?")
     both = a["finished"].astype(bool) & b["finished"].astype(bool)
-    if which is not None:
-        both &= which
+    if vehicles is not None:
+        both &= a["is_vehicle"].astype(bool) == vehicles
     return (float((a["delay_s"][both] - b["delay_s"][both]).mean()) if both.any() else float("nan")), int(both.sum())
 
 
@@ -186,7 +187,7 @@ def main() -> None:
         runs[v] = []
         for folder in shipped_seeds(v):
             print(f"{v} {folder.name}", flush=True)
-            runs[v].append((folder.name, seed_outcomes(folder, scenarios, opt.episodes, opt.out, code)))
+            runs[v].append((folder.name, seed_outcomes(folder, scenarios, opt.out, code)))
     if opt.run_only:
         return
     limit_s = load_policy(shipped_seeds(variants[0])[0]).cfg.episode_limit_s
@@ -220,11 +221,10 @@ def main() -> None:
             if v == ref:
                 continue
             cells, entry = [], {}
-            for label, which in (("all", None), ("vehicles", "v"), ("robots", "r")):
+            for label, vehicles in (("all", None), ("vehicles", True), ("robots", False)):
                 diffs, counts = [], []
                 for (_, a), (_, b) in zip(runs[ref], seeds, strict=False):
-                    mask = None if which is None else (a["is_vehicle"].astype(bool) == (which == "v"))
-                    d, c = paired(a, b, mask)
+                    d, c = paired(a, b, vehicles)
                     diffs.append(d)
                     counts.append(c)
                 entry[label] = {"diff_s": diffs, "agents": counts}

@@ -118,7 +118,8 @@ def test_delay_breakdown_splits_by_class_and_counts_time_outs_at_the_limit():
     assert row["vehicle_with_timeouts_s"] == pytest.approx((2.0 + 15.0) / 2) and row["robot_with_timeouts_s"] == 6.0
     # Paired: only agents both runs finish count; runs over other agents are refused.
     b = {**a, "finished": np.array([True, False, True, False, False]), "delay_s": np.array([5.0, 1.0, 3.0, 0, 0])}
-    assert db.paired(a, b) == (-3.0, 1)
+    assert db.paired(a, b) == (-3.0, 1) == db.paired(a, b, vehicles=True)
+    assert db.paired(a, b, vehicles=False)[1] == 0
     with pytest.raises(RuntimeError, match="same agents"):
         db.paired(a, {**b, "episode": np.array([0, 0, 0, 0, 1])})
 
