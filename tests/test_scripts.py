@@ -140,3 +140,54 @@ def test_delay_breakdown_due_times_line_up_with_the_outcomes_across_batches():
     moved = {**arrays, "due_s": np.roll(arrays["due_s"], 1)}
     with pytest.raises(RuntimeError, match="line up"):
         db.check_alignment(moved, cfg)
+
+
+def _am_stuck_diag():
+    sys.path.insert(0, str(ROOT / "scripts"))  # for its `diag_args` import
+    try:
+        spec = importlib.util.spec_from_file_location("am_stuck_diag", ROOT / "scripts" / "am_stuck_diag.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    return module
+
+
+def test_am_stuck_diag_tells_a_mask_hold_from_a_chosen_wait():
+    import torch
+
+    sd = _am_stuck_diag()
+    speed = torch.tensor([[0.0, 0.0, 0.0, 2.0, 0.04]])
+    start_ok = torch.tensor([[False, True, True, False, True]])
+    accel = torch.tensor([[-8.0, 0.0, 1.5, -1.0, -1.0]])
+    names = [sd.STATES[k] for k in sd.classify(speed, start_ok, accel)[0].tolist()]
+    assert names == ["held", "waits", "starts", "moving", "waits"]
+
+
+def test_am_stuck_diag_summary_lines_up_with_the_outcomes_and_the_policy_obeys_the_mask():
+    from dmps_verify.simulate import run_episodes, scenarios_for
+
+    sd = _am_stuck_diag()
+    pol = load_policy(ROOT / "dmps_verify" / "models" / "am" / "seed0")
+    probe = sd.Probe(pol)
+    res = run_episodes(scenarios_for("dense", 2, 20_000_000), probe, pol.cfg, batch_size=1)
+    assert len(probe.chunks) == 2
+    o = res.outcomes
+    top = {"vehicles": 10.0, "robots": 1.0}
+    out = sd.summarize(probe, o, pol.cfg.dt_s, top)
+    timed_out = o.spawned & ~o.finished & ~o.collided & ~o.offroad
+    for name, cls in (("vehicles", o.is_vehicle), ("robots", ~o.is_vehicle)):
+        assert out[name]["finished"]["agents"] == int((o.finished & cls).sum())
+        assert out[name]["timed_out"]["agents"] == int((timed_out & cls).sum())
+        for part in ("finished", "timed_out"):
+            if out[name][part]["agents"]:
+                assert sum(out[name][part][s] for s in sd.STATES) == pytest.approx(100.0)
+                assert 0.0 <= out[name][part]["speed_pct_of_max"] <= 100.0 * (13.89 if name == "vehicles" else 1.389)
+    counts = probe.flat("counts")
+    assert counts.sum() > 0 and counts.shape == (len(o.spawned), len(sd.STATES))
+    # AM-MAPPO takes only actions its mask allows, so the mask the probe recomputes never forbids the
+    # positive acceleration the policy picked.
+    assert out["vehicles"]["against_mask_steps"] == out["robots"]["against_mask_steps"] == 0
+    # Outcomes of other agents than the probe saw are refused.
+    with pytest.raises(ValueError, match="outcomes hold"):
+        sd.summarize(probe, res.outcomes.__class__(**{k: v[:-1] for k, v in vars(o).items()}), pol.cfg.dt_s, top)
