@@ -191,3 +191,24 @@ def test_am_stuck_diag_summary_lines_up_with_the_outcomes_and_the_policy_obeys_t
     # Outcomes of other agents than the probe saw are refused.
     with pytest.raises(ValueError, match="outcomes hold"):
         sd.summarize(probe, res.outcomes.__class__(**{k: v[:-1] for k, v in vars(o).items()}), pol.cfg.dt_s, top)
+
+
+def test_am_stuck_table_averages_over_seeds_and_names_the_seeds_that_give_a_value():
+    def summary(seed_held: float, robots_out: int) -> dict:
+        part = {"agents": 10, "moving": 50.0, "held": seed_held, "waits": 50.0 - seed_held, "starts": 0.0}
+        robots = {
+            "finished": part,
+            "timed_out": {**part, "agents": robots_out, "speed_pct_of_max": 20.0},
+            "at_limit": {"moving": 0.0, "held": 100.0, "waits": 0.0, "starts": 0.0},
+        }
+        vehicles = {"finished": part, "timed_out": {**part, "agents": 0}, "at_limit": {}}
+        return {"variant": "am", "vehicles": vehicles, "robots": robots}
+
+    spec = importlib.util.spec_from_file_location("am_stuck_table", ROOT / "scripts" / "am_stuck_table.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    rows = module.table([summary(30.0, 4), summary(40.0, 0)]).splitlines()[2:]
+    vehicles, robots = (row.split(" | ") for row in rows)
+    assert vehicles[3] == "10.0 / 0.0" and vehicles[4] == "-"
+    assert robots[3] == "10.0 / 2.0"
+    assert robots[4] == "30.0 (1 seed)" and robots[6] == "20.0 (1 seed)"
