@@ -1,24 +1,30 @@
 """Why AM-MAPPO's agents time out: held by the mask, or waiting by the policy's choice?
 
-    .venv/bin/python scripts/am_stuck_diag.py CHECKPOINT_DIR DENSITY EPISODES [--seed0 S]
+    .venv/bin/python scripts/am_stuck_diag.py CHECKPOINT_DIR DENSITY EPISODES [--seed0 S] [--json FILE] [--plot PNG]
 
 Runs the checkpoint's deterministic policy and, on every active agent-step, recomputes AM-MAPPO's
 action mask (``controllers/action_mask.py``) to sort the step into one of four states:
 
 - ``moving``: speed at or above ``STANDING_MPS``;
-- ``held``: standing, and the mask forbids every positive acceleration (for a vehicle at any steering
-  angle; this includes the steps where it forbids everything and the agent brakes fully);
+- ``held``: standing, the mask forbids every positive acceleration (for a vehicle at any steering
+  angle; this includes the steps where it forbids everything and the agent brakes fully), and the
+  policy picks none;
 - ``waits``: standing, a positive acceleration allowed, and the policy picks one that is not positive;
-- ``starts``: standing, and the policy picks a positive acceleration.
+- ``starts``: standing, and the policy picks a positive acceleration (for a policy that does not obey
+  the mask, also where the mask forbids it; those steps are counted apart as well).
 
 It prints, per class and per outcome (finished, timed out), the share of the agents' active steps in
-each state; for the agents still on the road at the time limit, the state of their last step; and who
-stands nearest to them then (the other class or their own, and whether that agent is itself held), which
-tells a deadlock (two agents each held by the other) from a queue or a wait. For a checkpoint that is not
-AM-MAPPO the mask is only a reference: it says what AM-MAPPO's mask would have allowed in the states that
-policy reached. Scenarios come from the validation seeds (20,000,000 on) by default. A diagnostic for
-docs/RESULTS.md.
+each state and their mean speed; for the agents still on the road at the time limit, the state of their
+last step; for those held then, how long they had been held without a break, and who stands nearest to
+them (the other class or their own, its heading against theirs, and whether that agent is itself held),
+which tells a standstill of two agents each held by the other, or a queue, from a wait. For a checkpoint
+that is not AM-MAPPO the mask is only a yardstick: it says what AM-MAPPO's mask would have allowed in the
+states that policy reached. Scenarios come from the validation seeds (20,000,000 on) by default. A
+diagnostic for docs/RESULTS.md; ``--json`` writes the summary that ``am_stuck_table.py`` tabulates, and
+``--plot`` draws the agents on the road at the limit in the scenario where most of them are held.
 """
+
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -63,6 +69,8 @@ class Chunk:
         self.held_run = torch.zeros(b, n, dtype=torch.long)
         self.against_mask = torch.zeros(b, n, dtype=torch.long)
         self.speed_sum = torch.zeros(b, n, dtype=torch.float64)
+        self.pose = torch.zeros(b, n, 3)
+        self.half = None
 
 
 class Probe:
@@ -77,6 +85,7 @@ class Probe:
         if batch is not self._batch:  # run_episodes starts a new batch of scenarios
             self._batch = batch
             self.chunks.append(Chunk(state))
+            self.chunks[-1].half = batch.half_extent_m.float().expand(*state.speed_mps.shape, 2).clone()
         c = self.chunks[-1]
         iv = batch.is_vehicle
         mv, mr = action_mask(batch, state, self.policy.cfg)
@@ -86,6 +95,8 @@ class Probe:
         cat = classify(state.speed_mps, start_ok, action[..., 0])
         c.against_mask += active & ~start_ok & (action[..., 0] > 0)
         c.speed_sum += torch.where(active, state.speed_mps.to(torch.float64), 0.0)
+        pose = torch.cat((state.pos_m, state.heading_rad[..., None]), -1).float()
+        c.pose = torch.where(active[..., None], pose, c.pose)
         c.counts += torch.nn.functional.one_hot(cat, len(STATES)) * active[..., None]
         c.last = torch.where(active, cat, c.last)
         c.held_run = torch.where(active, torch.where(cat == HELD, c.held_run + 1, 0), c.held_run)
@@ -109,6 +120,9 @@ class Probe:
 def main():
     parser = checkpoint_parser(__doc__)
     parser.add_argument("--json", help="also write the summary to this file")
+    parser.add_argument(
+        "--plot", help="draw the agents on the road at the limit, in the scenario with most held, to this PNG"
+    )
     opt = parser.parse_args()
     pol = load_policy(opt.folder)
     probe = Probe(pol)
@@ -118,6 +132,10 @@ def main():
     top = {"vehicles": pol.cfg.vehicle.speed_max_mps, "robots": pol.cfg.robot.speed_max_mps}
     out = summarize(probe, res.outcomes, pol.cfg.dt_s, top)
     print_summary(out)
+    if opt.plot:
+        label = f"{pol.variant} {Path(opt.folder).name}"
+        episode = plot_standstill(probe, res.outcomes, opt.plot, label, opt.seed0)
+        print(f"  {opt.plot}: scenario seed {opt.seed0 + episode}")
     if opt.json:
         import json
 
@@ -176,6 +194,46 @@ def summarize(probe: Probe, o, dt_s: float, speed_max_mps: dict[str, float]) -> 
             }
         out[name] = c
     return out
+
+
+STATE_COLOURS = {"moving": "tab:green", "held": "tab:red", "waits": "tab:orange", "starts": "tab:blue"}
+
+
+def plot_standstill(probe: Probe, o, path: str, label: str, seed0: int) -> int:
+    """Draws the agents still on the road at the limit, coloured by the state of their last step, in the
+    scenario where most of them are held; returns that scenario's index."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch, Polygon
+
+    from sim.map import arterial_map
+    from sim.render import _box, draw_map
+
+    last, pose, half = probe.flat("last"), probe.flat("pose"), probe.flat("half")
+    on_road = o.spawned & ~o.finished & ~o.collided & ~o.offroad
+    held = on_road & (last == HELD)
+    if not on_road.any():
+        raise ValueError("no agent is on the road at the limit; nothing to draw")
+    counts = np.bincount(o.episode[held if held.any() else on_road], minlength=int(o.episode.max()) + 1)
+    episode = int(counts.argmax())
+    fig, ax = plt.subplots(figsize=(11, 5))
+    draw_map(ax, arterial_map(), conflicts=True, xlim=(-30, 30))
+    for k in np.flatnonzero(on_road & (o.episode == episode)):
+        colour = STATE_COLOURS[STATES[last[k]]]
+        ax.add_patch(Polygon(_box(*pose[k], *half[k]), closed=True, fc=colour, ec="k", lw=0.6, zorder=6))
+    n_held, n_on = int((held & (o.episode == episode)).sum()), int((on_road & (o.episode == episode)).sum())
+    ax.set_title(
+        f"{label}, scenario seed {seed0 + episode}: the {n_on} agents on the road at the limit, {n_held} held",
+        fontsize=9,
+    )
+    handles = [Patch(fc=c, ec="k", label=s) for s, c in STATE_COLOURS.items()]
+    ax.legend(handles=handles + ax.get_legend_handles_labels()[0], loc="upper right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return episode
 
 
 def print_summary(out: dict) -> None:

@@ -164,7 +164,7 @@ def test_am_stuck_diag_tells_a_mask_hold_from_a_chosen_wait():
     assert names == ["held", "waits", "starts", "moving", "waits"]
 
 
-def test_am_stuck_diag_summary_lines_up_with_the_outcomes_and_the_policy_obeys_the_mask():
+def test_am_stuck_diag_summary_lines_up_with_the_outcomes_and_the_policy_obeys_the_mask(tmp_path):
     from dmps_verify.simulate import run_episodes, scenarios_for
 
     sd = _am_stuck_diag()
@@ -188,6 +188,8 @@ def test_am_stuck_diag_summary_lines_up_with_the_outcomes_and_the_policy_obeys_t
     # AM-MAPPO takes only actions its mask allows, so the mask the probe recomputes never forbids the
     # positive acceleration the policy picked.
     assert out["vehicles"]["against_mask_steps"] == out["robots"]["against_mask_steps"] == 0
+    episode = sd.plot_standstill(probe, o, str(tmp_path / "standstill.png"), "am seed0", 20_000_000)
+    assert episode in (0, 1) and (tmp_path / "standstill.png").stat().st_size > 10_000
     # Outcomes of other agents than the probe saw are refused.
     with pytest.raises(ValueError, match="outcomes hold"):
         sd.summarize(probe, res.outcomes.__class__(**{k: v[:-1] for k, v in vars(o).items()}), pol.cfg.dt_s, top)
