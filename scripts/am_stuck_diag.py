@@ -1,6 +1,7 @@
 """Why AM-MAPPO's agents time out: held by the mask, or waiting by the policy's choice?
 
-    .venv/bin/python scripts/am_stuck_diag.py CHECKPOINT_DIR DENSITY EPISODES [--seed0 S] [--json FILE] [--plot PNG]
+    .venv/bin/python scripts/am_stuck_diag.py CHECKPOINT_DIR DENSITY EPISODES [--seed0 S] [--json FILE]
+        [--plot PNG] [--eager]
 
 Runs the checkpoint's deterministic policy and, on every active agent-step, recomputes AM-MAPPO's
 action mask (``controllers/action_mask.py``) to sort the step into one of four states:
@@ -18,10 +19,12 @@ each state and their mean speed; for the agents still on the road at the time li
 last step; for those held then, how long they had been held without a break, and who stands nearest to
 them (the other class or their own, its heading against theirs, and whether that agent is itself held),
 which tells a standstill of two agents each held by the other, or a queue, from a wait. For a checkpoint
-that is not AM-MAPPO the mask is only a yardstick: it says what AM-MAPPO's mask would have allowed in the
-states that policy reached. Scenarios come from the validation seeds (20,000,000 on) by default. A
-diagnostic for docs/RESULTS.md; ``--json`` writes the summary that ``am_stuck_table.py`` tabulates, and
-``--plot`` draws the agents on the road at the limit in the scenario where most of them are held.
+that is not AM-MAPPO the mask is only a yardstick: it says what AM-MAPPO's mask would have allowed in
+the states that policy reached. ``--eager`` runs ``EagerUnderMask`` instead of the checkpoint's policy,
+a controller that starts whenever the mask allows it, to tell what the mask does from what the learned
+policy adds. Scenarios come from the validation seeds (20,000,000 on) by default. A diagnostic for
+docs/RESULTS.md; ``--json`` writes the summary that ``am_stuck_table.py`` tabulates, and ``--plot``
+draws the agents on the road at the limit in the scenario where most of them are held.
 """
 
 from pathlib import Path
@@ -30,7 +33,14 @@ import numpy as np
 import torch
 from diag_args import checkpoint_parser, run_and_report
 
-from controllers.action_mask import ROBOT_ACCELS, action_mask, vehicle_actions
+from controllers.action_mask import (
+    ROBOT_ACCELS,
+    ROBOT_BRAKE_INDEX,
+    VEHICLE_BRAKE_INDEX,
+    action_mask,
+    robot_actions,
+    vehicle_actions,
+)
 from dmps_verify.policies import load_policy
 from sim.state import ACTIVE, EMPTY
 
@@ -52,6 +62,29 @@ def classify(speed_mps: torch.Tensor, start_ok: torch.Tensor, accel: torch.Tenso
     cat = torch.where(standing & ~start_ok, HELD, cat)
     cat = torch.where(standing & start_ok & (accel <= 0), WAITS, cat)
     return torch.where(standing & (accel > 0), STARTS, cat)
+
+
+class EagerUnderMask:
+    """A reference controller under AM-MAPPO's mask that starts whenever the mask lets it: each vehicle takes
+    the fastest allowed straight action (the fastest allowed action if no straight one is), each robot the
+    highest allowed acceleration, and an agent with every action forbidden brakes fully, as AM-MAPPO does."""
+
+    variant = "am-eager"
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        acts = vehicle_actions()
+        # straight actions rank above steered ones, then by acceleration
+        self._v_rank = acts[:, 0] + 100.0 * (acts[:, 1] == 0)
+        self._r_rank = robot_actions()[:, 0]
+
+    def __call__(self, batch, state, obs):
+        mv, mr = action_mask(batch, state, self.cfg)
+        iv = torch.where(mv, self._v_rank, -1e9).argmax(-1)
+        ir = torch.where(mr, self._r_rank, -1e9).argmax(-1)
+        iv = torch.where(mv.any(-1), iv, VEHICLE_BRAKE_INDEX)
+        ir = torch.where(mr.any(-1), ir, ROBOT_BRAKE_INDEX)
+        return torch.cat((vehicle_actions()[iv], robot_actions()[ir]), 1).to(obs.dtype)
 
 
 class Chunk:
@@ -121,13 +154,20 @@ def main():
     parser = checkpoint_parser(__doc__)
     parser.add_argument("--json", help="also write the summary to this file")
     parser.add_argument(
+        "--eager",
+        action="store_true",
+        help="run EagerUnderMask (with the checkpoint's sim config) instead of its policy",
+    )
+    parser.add_argument(
         "--plot", help="draw the agents on the road at the limit, in the scenario with most held, to this PNG"
     )
     opt = parser.parse_args()
     pol = load_policy(opt.folder)
+    if opt.eager:
+        pol = EagerUnderMask(pol.cfg)
     probe = Probe(pol)
     res = run_and_report(opt, probe, pol.cfg, detail=f"{pol.variant}: ")
-    if pol.variant != "am":
+    if pol.variant not in ("am", "am-eager"):
         print(f"  ({pol.variant} is not AM-MAPPO: 'held' says what AM-MAPPO's mask would forbid in its states)")
     top = {"vehicles": pol.cfg.vehicle.speed_max_mps, "robots": pol.cfg.robot.speed_max_mps}
     out = summarize(probe, res.outcomes, pol.cfg.dt_s, top)

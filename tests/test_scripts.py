@@ -214,3 +214,40 @@ def test_am_stuck_table_averages_over_seeds_and_names_the_seeds_that_give_a_valu
     assert vehicles[3] == "10.0 / 0.0" and vehicles[4] == "-"
     assert robots[3] == "10.0 / 2.0"
     assert robots[4] == "30.0 (1 seed)" and robots[6] == "20.0 (1 seed)"
+
+
+def test_am_stuck_diag_eager_controller_takes_the_fastest_action_its_mask_allows():
+
+    from controllers.action_mask import action_mask, robot_actions, vehicle_actions
+    from dmps_verify.simulate import scenarios_for
+    from sim.config import SimConfig
+    from sim.env import IntersectionEnv
+
+    sd = _am_stuck_diag()
+    cfg = SimConfig()
+    eager = sd.EagerUnderMask(cfg)
+    env = IntersectionEnv(cfg)
+    obs = env.reset(scenarios_for("dense", 2, 20_000_000))
+    va, ra = vehicle_actions(), robot_actions()
+    nv = int(env.batch.is_vehicle.sum())
+    checked = 0
+    for _ in range(60):
+        mv, mr = action_mask(env.batch, env.state, cfg)
+        action = eager(env.batch, env.state, obs)
+        active = env.state.active
+        for b, k in active[:, :nv].nonzero().tolist():
+            allowed = va[mv[b, k]]
+            if len(allowed) == 0:
+                assert action[b, k].tolist() == [-8.0, 0.0]
+                continue
+            straight = allowed[allowed[:, 1] == 0]
+            best = (straight if len(straight) else allowed)[:, 0].max()
+            assert action[b, k, 0] == best and (not len(straight) or action[b, k, 1] == 0)
+            checked += 1
+        for b, k in active[:, nv:].nonzero().tolist():
+            allowed = ra[mr[b, k]]
+            want = allowed[:, 0].max() if len(allowed) else -1.0
+            assert action[b, nv + k, 0] == want
+            checked += 1
+        obs = env.step(action).obs
+    assert checked > 500
