@@ -90,9 +90,10 @@ class EagerUnderMask:
 class Chunk:
     """Per-slot tallies of one batch of scenarios, (B, N)."""
 
-    def __init__(self, state):
+    def __init__(self, batch, state):
         b, n = state.speed_mps.shape
         self.present = (state.status != EMPTY).clone()
+        self.half = batch.half_extent_m.float().expand(b, n, 2).clone()
         self.counts = torch.zeros(b, n, len(STATES), dtype=torch.long)
         self.last = torch.full((b, n), -1, dtype=torch.long)
         self.near_dist = torch.full((b, n), float("nan"))
@@ -103,7 +104,6 @@ class Chunk:
         self.against_mask = torch.zeros(b, n, dtype=torch.long)
         self.speed_sum = torch.zeros(b, n, dtype=torch.float64)
         self.pose = torch.zeros(b, n, 3)
-        self.half = None
 
 
 class Probe:
@@ -117,8 +117,7 @@ class Probe:
     def __call__(self, batch, state, obs):
         if batch is not self._batch:  # run_episodes starts a new batch of scenarios
             self._batch = batch
-            self.chunks.append(Chunk(state))
-            self.chunks[-1].half = batch.half_extent_m.float().expand(*state.speed_mps.shape, 2).clone()
+            self.chunks.append(Chunk(batch, state))
         c = self.chunks[-1]
         iv = batch.is_vehicle
         mv, mr = action_mask(batch, state, self.policy.cfg)
