@@ -173,7 +173,7 @@ def test_am_stuck_diag_summary_lines_up_with_the_outcomes_and_the_policy_obeys_t
     res = run_episodes(scenarios_for("dense", 2, 20_000_000), probe, pol.cfg, batch_size=1)
     assert len(probe.chunks) == 2
     o = res.outcomes
-    top = {"vehicles": 10.0, "robots": 1.0}
+    top = {"vehicles": pol.cfg.vehicle.speed_max_mps, "robots": pol.cfg.robot.speed_max_mps}
     out = sd.summarize(probe, o, pol.cfg.dt_s, top)
     timed_out = o.spawned & ~o.finished & ~o.collided & ~o.offroad
     for name, cls in (("vehicles", o.is_vehicle), ("robots", ~o.is_vehicle)):
@@ -182,7 +182,7 @@ def test_am_stuck_diag_summary_lines_up_with_the_outcomes_and_the_policy_obeys_t
         for part in ("finished", "timed_out"):
             if out[name][part]["agents"]:
                 assert sum(out[name][part][s] for s in sd.STATES) == pytest.approx(100.0)
-                assert 0.0 <= out[name][part]["speed_pct_of_max"] <= 100.0 * (13.89 if name == "vehicles" else 1.389)
+                assert 0.0 < out[name][part]["speed_pct_of_max"] <= 100.0
     counts = probe.flat("counts")
     assert counts.sum() > 0 and counts.shape == (len(o.spawned), len(sd.STATES))
     # AM-MAPPO takes only actions its mask allows, so the mask the probe recomputes never forbids the
