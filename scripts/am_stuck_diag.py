@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from diag_args import checkpoint_parser, run_and_report
+from diag_args import checkpoint_parser, run_and_report, timed_out
 
 from controllers.action_mask import (
     ROBOT_ACCELS,
@@ -201,11 +201,11 @@ def summarize(probe: Probe, o, dt_s: float, speed_max_mps: dict[str, float]) -> 
     near_dist, near_vehicle, near_state = probe.flat("near_dist"), probe.flat("near_vehicle"), probe.flat("near_state")
     near_cos, held_s = probe.flat("near_cos"), probe.flat("held_run") * dt_s
     against, speed_sum = probe.flat("against_mask"), probe.flat("speed_sum")
-    timed_out = o.spawned & ~o.finished & ~o.collided & ~o.offroad
+    out_at_limit = timed_out(o)
     out = {}
     for name, cls in (("vehicles", o.is_vehicle), ("robots", ~o.is_vehicle)):
         c = {}
-        for outcome, sel in (("finished", o.finished & cls), ("timed_out", timed_out & cls)):
+        for outcome, sel in (("finished", o.finished & cls), ("timed_out", out_at_limit & cls)):
             steps = counts[sel].sum(0)
             total = max(int(steps.sum()), 1)
             c[outcome] = {
@@ -213,7 +213,7 @@ def summarize(probe: Probe, o, dt_s: float, speed_max_mps: dict[str, float]) -> 
                 **{s: 100.0 * int(k) / total for s, k in zip(STATES, steps, strict=True)},
                 "speed_pct_of_max": 100.0 * float(speed_sum[sel].sum()) / total / speed_max_mps[name],
             }
-        sel = timed_out & cls
+        sel = out_at_limit & cls
         c["against_mask_steps"] = int(against[cls].sum())
         c["at_limit"] = shares(last[sel])
         held = sel & (last == HELD)
@@ -251,7 +251,7 @@ def plot_standstill(probe: Probe, o, path: str, label: str, seed0: int) -> int:
     from sim.render import _box, draw_map
 
     last, pose, half = probe.flat("last"), probe.flat("pose"), probe.flat("half")
-    on_road = o.spawned & ~o.finished & ~o.collided & ~o.offroad
+    on_road = timed_out(o)
     held = on_road & (last == HELD)
     if not on_road.any():
         raise ValueError("no agent is on the road at the limit; nothing to draw")

@@ -45,6 +45,12 @@ def override_alpha(policy, alpha: float | None) -> None:
         policy.agents.dmps.cfg = dataclasses.replace(policy.agents.dmps.cfg, alpha=alpha)
 
 
+def timed_out(o):
+    """Agents of ``AgentOutcomes`` (or anything with its boolean fields) still on the road at the limit: spawned,
+    and neither finished, collided nor off the road."""
+    return o.spawned & ~o.finished & ~o.collided & ~o.offroad
+
+
 def report_by_class(label: str, res) -> None:
     """Prints ``label``, the collision rates by pair (vr / vv / rr), success and delay of a ``run_episodes``
     result, then each class's shares that finish, collide, time out and leave the road."""
@@ -60,7 +66,7 @@ def report_by_class(label: str, res) -> None:
         share = {
             "finish": (o.finished & mask).sum(),
             "collide": (o.collided & mask).sum(),
-            "time out": (mask & ~o.finished & ~o.collided & ~o.offroad).sum(),
+            "time out": (mask & timed_out(o)).sum(),
             "off road": (o.offroad & mask).sum(),
         }
         parts = ", ".join(f"{k} {100 * v / total:.1f}%" for k, v in share.items())

@@ -87,15 +87,20 @@ def test_matrix_times_counts_only_evaluated_seeds_and_flags_those_over_the_budge
     assert script("matrix_times.py", "--stage", str(tmp_path / "nothing")).returncode == 2
 
 
-def _delay_breakdown():
-    spec = importlib.util.spec_from_file_location("delay_breakdown", ROOT / "scripts" / "delay_breakdown.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+def load_script(name: str):
+    """Imports ``scripts/<name>.py`` as a module, with scripts/ on the path for its ``diag_args`` import."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
     return module
 
 
 def test_delay_breakdown_splits_by_class_and_counts_time_outs_at_the_limit():
-    db = _delay_breakdown()
+    db = load_script("delay_breakdown")
     # A finished vehicle (delay 2 s), a finished robot (6 s), a vehicle still driving at the limit (due at 30 s,
     # so 15 s of delay by 45 s), a robot that collided, and a vehicle that never entered.
     a = {
@@ -128,7 +133,7 @@ def test_delay_breakdown_due_times_line_up_with_the_outcomes_across_batches():
     from dmps_verify.simulate import make_controller, scenarios_for
     from sim.config import SimConfig
 
-    db = _delay_breakdown()
+    db = load_script("delay_breakdown")
     cfg = SimConfig()
     scenarios = scenarios_for("dense", 3, 7)
     arrays, metrics = db.agent_outcomes(scenarios, make_controller("scripted", cfg), cfg, batch_size=2)
@@ -142,21 +147,10 @@ def test_delay_breakdown_due_times_line_up_with_the_outcomes_across_batches():
         db.check_alignment(moved, cfg)
 
 
-def _am_stuck_diag():
-    sys.path.insert(0, str(ROOT / "scripts"))  # for its `diag_args` import
-    try:
-        spec = importlib.util.spec_from_file_location("am_stuck_diag", ROOT / "scripts" / "am_stuck_diag.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(ROOT / "scripts"))
-    return module
-
-
 def test_am_stuck_diag_tells_a_mask_hold_from_a_chosen_wait():
     import torch
 
-    sd = _am_stuck_diag()
+    sd = load_script("am_stuck_diag")
     speed = torch.tensor([[0.0, 0.0, 0.0, 2.0, 0.04]])
     start_ok = torch.tensor([[False, True, True, False, True]])
     accel = torch.tensor([[-8.0, 0.0, 1.5, -1.0, -1.0]])
@@ -167,7 +161,7 @@ def test_am_stuck_diag_tells_a_mask_hold_from_a_chosen_wait():
 def test_am_stuck_diag_summary_lines_up_with_the_outcomes_and_the_policy_obeys_the_mask(tmp_path):
     from dmps_verify.simulate import run_episodes, scenarios_for
 
-    sd = _am_stuck_diag()
+    sd = load_script("am_stuck_diag")
     pol = load_policy(ROOT / "dmps_verify" / "models" / "am" / "seed0")
     probe = sd.Probe(pol)
     res = run_episodes(scenarios_for("dense", 2, 20_000_000), probe, pol.cfg, batch_size=1)
@@ -206,10 +200,7 @@ def test_am_stuck_table_averages_over_seeds_and_names_the_seeds_that_give_a_valu
         vehicles = {"finished": part, "timed_out": {**part, "agents": 0}, "at_limit": {}}
         return {"variant": "am", "vehicles": vehicles, "robots": robots}
 
-    spec = importlib.util.spec_from_file_location("am_stuck_table", ROOT / "scripts" / "am_stuck_table.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    rows = module.table([summary(30.0, 4), summary(40.0, 0)]).splitlines()[2:]
+    rows = load_script("am_stuck_table").table([summary(30.0, 4), summary(40.0, 0)]).splitlines()[2:]
     vehicles, robots = (row.split(" | ") for row in rows)
     assert vehicles[3] == "10.0 / 0.0" and vehicles[4] == "-"
     assert robots[3] == "10.0 / 2.0"
@@ -223,7 +214,7 @@ def test_am_stuck_diag_eager_controller_takes_the_fastest_action_its_mask_allows
     from sim.config import SimConfig
     from sim.env import IntersectionEnv
 
-    sd = _am_stuck_diag()
+    sd = load_script("am_stuck_diag")
     cfg = SimConfig()
     eager = sd.EagerUnderMask(cfg)
     env = IntersectionEnv(cfg)
