@@ -213,23 +213,31 @@ def _cost_and_grad_adjoint(model, obs, action, mask):
     m_u = w_iz @ w_o  # (Hd, Hd): u's step
     step_t = (w_uv @ w_o).T  # (Hd, Hd + Hc): h to the step of [u, v]
     beta = w_uv @ b_o
-    # s_k = [u_k, v_k], one row per agent, written in place into s_all[k] (k = 0..H).
-    s_all = z0.new_empty(n_steps + 1, z0.shape[0], w_uv.shape[0])
-    torch.addmm(torch.cat((b_in, lin1.bias)), z0, w_uv.T, out=s_all[0])
-    s_all[0, :, :hd] += action.reshape(-1, action.shape[-1]) @ w_ia.T
+    # u_k and v_k, one row per agent, each its own contiguous buffer stepped in place (tanh runs about a fifth
+    # slower on a column slice of a joint [u, v] buffer). The backward pass reads only the slopes and the critic's
+    # hidden layer, which are kept per step; a buffer per step of [u, v] would cost a copy of it a step.
+    s0 = torch.addmm(torch.cat((b_in, lin1.bias)), z0, w_uv.T)
+    u, v = s0[:, :hd].contiguous(), s0[:, hd:].contiguous()
+    u += action.reshape(-1, action.shape[-1]) @ w_ia.T
+    step_u, step_v = step_t[:, :hd], step_t[:, hd:]
+    beta_u, beta_v = beta[:hd], beta[hd:]
     slope = z0.new_empty(n_steps, z0.shape[0], hd)  # 1 - h_k^2, k = 0..H-1
+    t_v = z0.new_empty(n_steps, z0.shape[0], v.shape[1])  # tanh(v_k), k = 1..H
     pre = z0.new_empty(n_steps, z0.shape[0])  # the critic's pre-activation at k = 1..H
     one = z0.new_ones(())
+    h = z0.new_empty(z0.shape[0], hd)
     for k in range(n_steps):
-        h = torch.tanh(s_all[k, :, :hd])
+        torch.tanh(u, out=h)
         torch.addcmul(one, h, h, value=-1.0, out=slope[k])
-        torch.addmm(s_all[k], h, step_t, out=s_all[k + 1]).add_(beta)
-        torch.mv(torch.tanh(s_all[k + 1, :, hd:]), lin2.weight[0], out=pre[k])
+        u.addmm_(h, step_u).add_(beta_u)
+        v.addmm_(h, step_v).add_(beta_v)
+        torch.tanh(v, out=t_v[k])
+        torch.mv(t_v[k], lin2.weight[0], out=pre[k])
     pre = pre.T + lin2.bias[0]  # (N, H)
     costs = torch.nn.functional.softplus(pre)
     cost, k_star = costs.max(-1)  # k_star: index of c_{k*} among k = 1..H (first maximum)
     rows = torch.arange(z0.shape[0], device=z0.device)
-    t_star = torch.tanh(s_all[k_star + 1, rows, hd:])  # (N, Hc)
+    t_star = t_v[k_star, rows]  # (N, Hc)
     nu = torch.sigmoid(pre[rows, k_star])[:, None] * lin2.weight[0] * (1.0 - t_star * t_star)
     q = nu @ step_t.T[hd:]  # (N, Hd): (W_1 W_o)^T nu
     reach = (torch.arange(n_steps, device=z0.device)[:, None] <= k_star).to(q.dtype)[..., None]  # [j < k*]

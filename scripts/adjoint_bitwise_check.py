@@ -7,7 +7,7 @@ traffic) with random actions:
   width, so splitting one product into two column blocks moves the last bit or two; its float32 product does not.
 
 Exits 1 on any float32 difference or any float64 difference over that. For a change to the adjoint that should not
-change a result, such as the commit that stepped [u, v] in place:
+change a result, such as the one that stepped u and v in place:
 
     git show HEAD:controllers/dmps.py > /tmp/old_dmps.py
     # edit controllers/dmps.py
