@@ -151,8 +151,11 @@ def shipped_dmps_size() -> tuple[int, int, int]:
     return cfg.latent_dim, cfg.hidden_dim, cfg.horizon
 
 
-def bench_dmps(shipped: tuple[int, int, int] | None = None, repeats: int = 300, batch: int = 256) -> dict:
-    """Latency of one DMPS correction for a dense scene (25 agents), and batched throughput.
+def bench_dmps(
+    shipped: tuple[int, int, int] | None = None, repeats: int = 300, batch: int = 256, batched_calls: int = 30
+) -> dict:
+    """Latency of one DMPS correction for a dense scene (25 agents), and batched throughput: the median over
+    ``batched_calls`` corrections of ``batch`` dense scenes, after 3 untimed ones.
 
     Sizes: the paper's preset (latent 256, hidden 256, H = 10) and the shipped size, ``shipped`` =
     (latent, hidden, H), by default read from the shipped checkpoint (``shipped_dmps_size``). Every
@@ -182,8 +185,10 @@ def bench_dmps(shipped: tuple[int, int, int] | None = None, repeats: int = 300, 
                 t0 = time.perf_counter()
                 correct(model, obs1, a1, mask, method=method)
                 lat.append(time.perf_counter() - t0)
+            for _ in range(3):
+                correct(model, obs_b, ab, mask, method=method)
             thr = []
-            for _ in range(5):
+            for _ in range(batched_calls):
                 t0 = time.perf_counter()
                 correct(model, obs_b, ab, mask, method=method)
                 thr.append(obs_b.shape[0] * obs_b.shape[1] / (time.perf_counter() - t0))
@@ -196,6 +201,7 @@ def bench_dmps(shipped: tuple[int, int, int] | None = None, repeats: int = 300, 
                     "horizon": horizon,
                     "agents": obs1.shape[1],
                     "batch_scenes": batch,
+                    "batched_calls": batched_calls,
                     "method": method,
                 }
             )

@@ -273,7 +273,7 @@ def _bench_dmps(args) -> int:
             latent = hidden = args.shipped_latent
         horizon = horizon if args.shipped_horizon is None else args.shipped_horizon
         shipped = (latent, hidden, horizon)
-    res = bench_dmps(shipped)
+    res = bench_dmps(shipped, batched_calls=args.batched_calls)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -623,6 +623,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--shipped-horizon", type=int, default=None, help="bench dmps: the shipped H (default: the checkpoint's)"
     )
+    s.add_argument(
+        "--batched-calls", type=int, default=30, help="bench dmps: timed batched corrections (median reported)"
+    )
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--batch-sizes", default="1,64,256")
     s.add_argument("--steps", type=int, default=20, help="timed steps (bench safety: consecutive states)")
@@ -643,6 +646,7 @@ def _check_args(args) -> None:
         "rollout_len",
         "checkpoint_every",
         "iterations",
+        "batched_calls",
     ):
         v = getattr(args, name, None)
         if v is not None and v < 1:
