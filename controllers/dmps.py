@@ -200,6 +200,17 @@ def _cost_and_grad_adjoint(model, obs, action, mask):
         nu = dC/dv_{k*} = sigmoid(pre_{k*}) w_2 * (1 - tanh(v_{k*})^2),      dC/da = W_ia^T mu_0,
 
     the subgradient of the max that forward-mode takes (the first maximum).
+
+    tanh is taken through the logistic function, tanh(u) = 2 sigmoid(2u) - 1, because ``torch.sigmoid`` runs
+    about three times as fast as ``torch.tanh`` here and tanh was half the batched correction's time
+    (docs/BENCHMARKS.md). The unroll carries x = 2u and y = 2v, and s = sigmoid(x) stands for h = 2s - 1
+    with every affine map folded into the weights:
+
+        x_{k+1} = x_k + s_k (4 M_u) + 2 (W_iz b_o - 1^T M_u),      1 - h^2 = 4 s (1 - s),
+
+    with M_u = (W_iz W_o)^T the step as applied to a row of h (and alike for y). The same function as
+    the tanh unroll of ``model.step_costs`` (``"autograd"``); the float32 results differ from it in the
+    last bits only.
     """
     z0 = model.encoder(obs)
     lead, zdim, n_steps = z0.shape[:-1], z0.shape[-1], model.cfg.horizon
@@ -208,43 +219,49 @@ def _cost_and_grad_adjoint(model, obs, action, mask):
     w_iz, w_ia = w_in[:, :zdim], w_in[:, zdim:]  # (Hd, Z), (Hd, A)
     w_o, b_o = model.dyn_out.weight, model.dyn_out.bias  # (Z, Hd)
     lin1, lin2 = model.critic[0], model.critic[2]
+    w_2 = lin2.weight[0]
     hd = w_iz.shape[0]
     w_uv = torch.cat((w_iz, lin1.weight))  # (Hd + Hc, Z): z to [u, v]
-    m_u = w_iz @ w_o  # (Hd, Hd): u's step
-    step_t = (w_uv @ w_o).T  # (Hd, Hd + Hc): h to the step of [u, v]
-    beta = w_uv @ b_o
-    # u_k and v_k, one row per agent, each its own contiguous buffer stepped in place (tanh runs about a fifth
-    # slower on a column slice of a joint [u, v] buffer). The backward pass reads only the slopes and the critic's
-    # hidden layer, which are kept per step; a buffer per step of [u, v] would cost a copy of it a step.
-    s0 = torch.addmm(torch.cat((b_in, lin1.bias)), z0, w_uv.T)
-    u, v = s0[:, :hd].contiguous(), s0[:, hd:].contiguous()
-    u += action.reshape(-1, action.shape[-1]) @ w_ia.T
-    step_u, step_v = step_t[:, :hd], step_t[:, hd:]
-    beta_u, beta_v = beta[:hd], beta[hd:]
-    slope = z0.new_empty(n_steps, z0.shape[0], hd)  # 1 - h_k^2, k = 0..H-1
-    t_v = z0.new_empty(n_steps, z0.shape[0], v.shape[1])  # tanh(v_k), k = 1..H
-    pre = z0.new_empty(n_steps, z0.shape[0])  # the critic's pre-activation at k = 1..H
-    one = z0.new_ones(())
-    h = z0.new_empty(z0.shape[0], hd)
+    step_t = (w_uv @ w_o).T  # (Hd, Hd + Hc): a row of h to the step of [u, v]
+    shift = 2.0 * (w_uv @ b_o - step_t.sum(0))  # the step's constant part, for [x, y]
+    step4 = 4.0 * step_t  # a row of s to the step of [x, y]
+    step_x, step_y = step4[:, :hd].contiguous(), step4[:, hd:].contiguous()
+    shift_x, shift_y = shift[:hd], shift[hd:]
+    # x_k and y_k, one row per agent, each its own contiguous buffer stepped in place (an element-wise op runs
+    # slower on a column slice of a joint buffer). The backward pass reads only the slopes and the critic's
+    # sigmoids, which are kept per step; a buffer per step of [x, y] would cost a copy of it a step.
+    s0 = torch.addmm(torch.cat((b_in, lin1.bias)), z0, w_uv.T).mul_(2.0)
+    x, y = s0[:, :hd].contiguous(), s0[:, hd:].contiguous()
+    x.addmm_(action.reshape(-1, action.shape[-1]), w_ia.T, alpha=2.0)
+    slope = z0.new_empty(n_steps, z0.shape[0], hd)  # s_k (1 - s_k) = (1 - h_k^2) / 4, k = 0..H-1
+    s_v = z0.new_empty(n_steps, z0.shape[0], y.shape[1])  # sigmoid(y_k), k = 1..H
+    pre = z0.new_empty(n_steps, z0.shape[0])  # the critic's pre-activation at k = 1..H, less its constant
+    s = z0.new_empty(z0.shape[0], hd)
+    w_2x2 = 2.0 * w_2
     for k in range(n_steps):
-        torch.tanh(u, out=h)
-        torch.addcmul(one, h, h, value=-1.0, out=slope[k])
-        u.addmm_(h, step_u).add_(beta_u)
-        v.addmm_(h, step_v).add_(beta_v)
-        torch.tanh(v, out=t_v[k])
-        torch.mv(t_v[k], lin2.weight[0], out=pre[k])
-    pre = pre.T + lin2.bias[0]  # (N, H)
+        torch.sigmoid(x, out=s)
+        torch.addcmul(s, s, s, value=-1.0, out=slope[k])
+        x.addmm_(s, step_x).add_(shift_x)
+        y.addmm_(s, step_y).add_(shift_y)
+        torch.sigmoid(y, out=s_v[k])
+        torch.mv(s_v[k], w_2x2, out=pre[k])
+    pre = pre.T + (lin2.bias[0] - w_2.sum())  # (N, H): w_2^T (2 s_v - 1) + b_2
     costs = torch.nn.functional.softplus(pre)
     cost, k_star = costs.max(-1)  # k_star: index of c_{k*} among k = 1..H (first maximum)
     rows = torch.arange(z0.shape[0], device=z0.device)
-    t_star = t_v[k_star, rows]  # (N, Hc)
-    nu = torch.sigmoid(pre[rows, k_star])[:, None] * lin2.weight[0] * (1.0 - t_star * t_star)
-    q = nu @ step_t.T[hd:]  # (N, Hd): (W_1 W_o)^T nu
+    s_star = s_v[k_star, rows]  # (N, Hc)
+    nu = torch.sigmoid(pre[rows, k_star])[:, None] * (4.0 * w_2) * (s_star - s_star * s_star)
+    # The slopes are kept divided by 4, so both terms of the recursion carry the 4: q = 4 (W_1 W_o)^T nu, and
+    # step_x^T = 4 (W_iz W_o) is M_u^T scaled alike.
+    q = nu @ step_y.T  # (N, Hd)
+    m_u4 = step_x.T
     reach = (torch.arange(n_steps, device=z0.device)[:, None] <= k_star).to(q.dtype)[..., None]  # [j < k*]
     mu = torch.zeros_like(q)
+    g = torch.empty_like(q)
     for j in range(n_steps - 1, -1, -1):
-        g = torch.addcmul(mu @ m_u, q, reach[j])
-        mu = torch.addcmul(mu, g, slope[j])
+        torch.mm(mu, m_u4, out=g)
+        g.addcmul_(q, reach[j])
+        mu.addcmul_(g, slope[j])
     cost, costs = cost.view(lead), costs.view(*lead, n_steps)
     grad = (mu @ w_ia).view(*lead, -1)  # (..., A)
     if mask is not None:
