@@ -522,6 +522,21 @@ def write_plots(results: dict, out: Path) -> list[Path]:
                     xs, [p for p in pv if p is not None], color="tab:red", marker="_", s=400, zorder=5, label="paper"
                 )
             ax.set_title(LABELS[key])
+            if key == "avg_delay_s":
+                # The delay leaves out the agents still driving at the limit; how many that is belongs beside it.
+                ax.set_title("delay s (agents that finished)")
+                for i, v in enumerate(variants):
+                    share = results[v].get("timeout_rate", {}).get("mean")
+                    top = means[i] + stds[i]
+                    if share is not None and math.isfinite(share):
+                        ax.annotate(
+                            f"{share:.0f}% time out",
+                            (i, top if math.isfinite(top) else 0.0),
+                            textcoords="offset points",
+                            xytext=(0, 3),
+                            ha="center",
+                            fontsize=7,
+                        )
             ax.tick_params(axis="x", rotation=30)
         axes[0].legend(fontsize=8)
         fig.suptitle(title)

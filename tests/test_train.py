@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -218,6 +219,35 @@ def test_timeout_rate_counts_the_agents_still_driving_when_the_episode_ends():
     t = timeout_rate(res.metrics)
     assert t["count"] == int(driving.sum()) and t["of"] == int(o.spawned.sum())
     assert t["count"] > 0  # the scripted baseline leaves agents on the road in dense traffic
+
+
+def test_the_delay_panel_names_each_methods_time_out_share(tmp_path, monkeypatch):
+    """The delay counts only the agents that finish, so Fig. 5 says beside each bar how many did not."""
+    import matplotlib.figure
+
+    from dmps_verify.evaluate import METRIC_KEYS, write_plots
+
+    def entry(mean):
+        return {"mean": mean, "std": 0.5, "per_seed": [mean]}
+
+    history = [[{"agent_steps": 0, "step_reward": 0.0}, {"agent_steps": 100, "step_reward": 1.0}]]
+    results = {
+        v: {**{k: entry(5.0) for k in METRIC_KEYS}, "timeout_rate": entry(share), "history": history}
+        for v, share in (("vanilla", 2.3), ("rs", 4.1), ("am", 34.4), ("dmps", 8.5))
+    }
+    texts = {}
+    save = matplotlib.figure.Figure.savefig
+
+    def keep_texts(fig, path, *a, **k):
+        texts[Path(path).name] = [t.get_text() for ax in fig.axes for t in [ax.title, *ax.texts]]
+        return save(fig, path, *a, **k)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep_texts)
+    write_plots(results, tmp_path)
+    fig5 = texts["fig5_success_delay.png"]
+    assert "delay s (agents that finished)" in fig5
+    assert [t for t in fig5 if t.endswith("time out")] == ["2% time out", "4% time out", "34% time out", "8% time out"]
+    assert not any(t.endswith("time out") for t in texts["fig4_collisions.png"])
 
 
 def test_paper_claims_are_decided_on_the_means():
