@@ -514,6 +514,11 @@ def write_plots(results: dict, out: Path) -> list[Path]:
             means = [results[v][key]["mean"] for v in variants]
             stds = [results[v][key]["std"] for v in variants]
             ax.bar(variants, means, yerr=stds, capsize=3, color="tab:blue", alpha=0.8, label="ours")
+            # Five seeds are few enough to show: each seed's own figure, spread a little across its bar.
+            for i, v in enumerate(variants):
+                ys = [y for y in results[v][key].get("per_seed", []) if y is not None and math.isfinite(y)]
+                xs = i + (np.linspace(-0.2, 0.2, len(ys)) if len(ys) > 1 else np.zeros(len(ys)))
+                ax.scatter(xs, ys, s=9, color="black", zorder=4, label="seeds" if i == 0 else None)
             paper = {**PAPER_TABLE1, **PAPER_TABLE2}
             pv = [paper.get(v, {}).get(key) for v in variants]
             if any(p is not None for p in pv):
@@ -538,9 +543,10 @@ def write_plots(results: dict, out: Path) -> list[Path]:
                             fontsize=7,
                         )
             ax.tick_params(axis="x", rotation=30)
-        axes[0].legend(fontsize=8)
-        fig.suptitle(title)
-        fig.tight_layout()
+        # Beside the panels, where it hides no bar, seed or paper mark.
+        fig.legend(*axes[0].get_legend_handles_labels(), fontsize=8, loc="center right")
+        fig.suptitle(f"{title} (bars: mean +- std over seeds)")
+        fig.tight_layout(rect=(0, 0, 0.9, 1))
         paths.append(out / fname)
         fig.savefig(paths[-1], dpi=110)
         plt.close(fig)

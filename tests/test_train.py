@@ -222,24 +222,32 @@ def test_timeout_rate_counts_the_agents_still_driving_when_the_episode_ends():
 
 
 def test_the_delay_panel_names_each_methods_time_out_share(tmp_path, monkeypatch):
-    """The delay counts only the agents that finish, so Fig. 5 says beside each bar how many did not."""
+    """The delay counts only the agents that finish, so Fig. 5 says beside each bar how many did not; every bar
+    shows its seeds' own figures as dots."""
+    import matplotlib.collections
     import matplotlib.figure
 
     from dmps_verify.evaluate import METRIC_KEYS, write_plots
 
     def entry(mean):
-        return {"mean": mean, "std": 0.5, "per_seed": [mean]}
+        return {"mean": mean, "std": 0.5, "per_seed": [mean - 0.5, mean, mean + 0.5]}
 
     history = [[{"agent_steps": 0, "step_reward": 0.0}, {"agent_steps": 100, "step_reward": 1.0}]]
     results = {
         v: {**{k: entry(5.0) for k in METRIC_KEYS}, "timeout_rate": entry(share), "history": history}
         for v, share in (("vanilla", 2.3), ("rs", 4.1), ("am", 34.4), ("dmps", 8.5))
     }
-    texts = {}
+    texts, dots = {}, {}
     save = matplotlib.figure.Figure.savefig
 
     def keep_texts(fig, path, *a, **k):
         texts[Path(path).name] = [t.get_text() for ax in fig.axes for t in [ax.title, *ax.texts]]
+        dots[Path(path).name] = [
+            len(c.get_offsets())
+            for ax in fig.axes
+            for c in ax.collections
+            if isinstance(c, matplotlib.collections.PathCollection) and c.get_label() != "paper"
+        ]
         return save(fig, path, *a, **k)
 
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", keep_texts)
@@ -248,6 +256,7 @@ def test_the_delay_panel_names_each_methods_time_out_share(tmp_path, monkeypatch
     assert "delay s (agents that finished)" in fig5
     assert [t for t in fig5 if t.endswith("time out")] == ["2% time out", "4% time out", "34% time out", "8% time out"]
     assert not any(t.endswith("time out") for t in texts["fig4_collisions.png"])
+    assert dots["fig5_success_delay.png"] == [3] * 8  # two panels of four methods, three seeds each
 
 
 def test_paper_claims_are_decided_on_the_means():
