@@ -526,10 +526,9 @@ def write_plots(results: dict, out: Path) -> list[Path]:
                 ax.scatter(
                     xs, [p for p in pv if p is not None], color="tab:red", marker="_", s=400, zorder=5, label="paper"
                 )
-            ax.set_title(LABELS[key])
+            ax.set_title("delay s (agents that finished)" if key == "avg_delay_s" else LABELS[key])
             if key == "avg_delay_s":
                 # The delay leaves out the agents still driving at the limit; how many that is belongs beside it.
-                ax.set_title("delay s (agents that finished)")
                 for i, v in enumerate(variants):
                     share = results[v].get("timeout_rate", {}).get("mean")
                     top = means[i] + stds[i]
