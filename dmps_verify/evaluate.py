@@ -516,7 +516,7 @@ def write_plots(results: dict, out: Path) -> list[Path]:
             ax.bar(variants, means, yerr=stds, capsize=3, color="tab:blue", alpha=0.8, label="ours")
             # Five seeds are few enough to show: each seed's own figure, spread a little across its bar.
             for i, v in enumerate(variants):
-                ys = [y for y in results[v][key].get("per_seed", []) if y is not None and math.isfinite(y)]
+                ys = [y for y in results[v][key]["per_seed"] if math.isfinite(y)]
                 xs = i + (np.linspace(-0.2, 0.2, len(ys)) if len(ys) > 1 else np.zeros(len(ys)))
                 ax.scatter(xs, ys, s=9, color="black", zorder=4, label="seeds" if i == 0 else None)
             paper = {**PAPER_TABLE1, **PAPER_TABLE2}
@@ -530,9 +530,9 @@ def write_plots(results: dict, out: Path) -> list[Path]:
             if key == "avg_delay_s":
                 # The delay leaves out the agents still driving at the limit; how many that is belongs beside it.
                 for i, v in enumerate(variants):
-                    share = results[v].get("timeout_rate", {}).get("mean")
+                    share = results[v]["timeout_rate"]["mean"]
                     top = means[i] + stds[i]
-                    if share is not None and math.isfinite(share):
+                    if math.isfinite(share):
                         ax.annotate(
                             f"{share:.0f}% time out",
                             (i, top if math.isfinite(top) else 0.0),
