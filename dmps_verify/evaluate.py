@@ -504,6 +504,8 @@ def write_plots(results: dict, out: Path) -> list[Path]:
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
 
+    paper = {**PAPER_TABLE1, **PAPER_TABLE2}
+
     def bars(keys, variants, fname, title):
         variants = [v for v in variants if v in results]
         if not variants:
@@ -519,15 +521,16 @@ def write_plots(results: dict, out: Path) -> list[Path]:
                 ys = [y for y in results[v][key]["per_seed"] if math.isfinite(y)]
                 xs = i + (np.linspace(-0.2, 0.2, len(ys)) if len(ys) > 1 else np.zeros(len(ys)))
                 ax.scatter(xs, ys, s=9, color="black", zorder=4, label="seeds" if i == 0 else None)
-            paper = {**PAPER_TABLE1, **PAPER_TABLE2}
             pv = [paper.get(v, {}).get(key) for v in variants]
             if any(p is not None for p in pv):
                 xs = [v for v, p in zip(variants, pv, strict=True) if p is not None]
                 ax.scatter(
                     xs, [p for p in pv if p is not None], color="tab:red", marker="_", s=400, zorder=5, label="paper"
                 )
-            ax.set_title("delay s (agents that finished)" if key == "avg_delay_s" else LABELS[key])
-            if key == "avg_delay_s":
+            if key != "avg_delay_s":
+                ax.set_title(LABELS[key])
+            else:
+                ax.set_title("delay s (agents that finished)")
                 # The delay leaves out the agents still driving at the limit; how many that is belongs beside it.
                 for i, v in enumerate(variants):
                     share = results[v]["timeout_rate"]["mean"]
