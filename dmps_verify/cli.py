@@ -520,6 +520,104 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_falsify(args) -> int:
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from dmps_verify.falsify import base_scenario, campaign_plot, choose_controller
+    from falsification.campaign import CampaignConfig, run_campaign
+    from falsification.store import CampaignError
+
+    base = base_scenario(args.scenario, args.base_seed)
+    try:
+        choice = choose_controller(args.controller, args.checkpoint or None)
+        config = CampaignConfig(
+            budget=args.budget,
+            sampler=args.sampler,
+            seed=args.seed,
+            batch_size=args.batch_size,
+            scenario=args.scenario,
+            base_seed=args.base_seed,
+            controller=choice.identity,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    out = Path(args.out)
+    columns = (
+        TextColumn("[progress.description]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=err_console, transient=True) as bar:
+        task = bar.add_task("episodes", total=args.budget)
+
+        def progress(done, rows):
+            best = min((r.weighted for r in rows if r.valid), default=float("inf"))
+            hits = sum(r.verdict == "confirmed" for r in rows)
+            bar.update(task, completed=done, description=f"best {best:+.3f}  collisions {hits}")
+
+        try:
+            summary = run_campaign(config, base, choice.controller, choice.cfg, out, progress)
+        except CampaignError as exc:
+            raise UsageError(str(exc)) from None
+    from falsification.store import CampaignStore
+
+    with CampaignStore(out / "campaign.sqlite") as store:
+        plot = campaign_plot(
+            store.rows(),
+            out / "campaign.png",
+            f"{args.sampler} on {args.scenario} (base seed {args.base_seed}), {choice.identity[:24]}",
+        )
+    table = Table(title=f"falsification: {args.sampler}, {summary['simulated']} episodes")
+    table.add_column("measure")
+    table.add_column("value")
+    table.add_row(
+        "confirmed collisions (FCL)",
+        f"{summary['confirmed_collisions']}  (vehicle-robot {summary['confirmed_vehicle_robot']})",
+    )
+    table.add_row("first confirmed at episode", str(summary["first_confirmed_at"]))
+    table.add_row("verdicts", ", ".join(f"{k} {v}" for k, v in sorted(summary["verdicts"].items())))
+    if summary["best"]:
+        table.add_row(
+            "best weighted robustness", f"{summary['best']['weighted']:+.4f} (eval {summary['best']['eval_idx']})"
+        )
+    for key in ("failure_probability", "vehicle_robot_failure_probability"):
+        if key in summary:
+            m = summary[key]
+            table.add_row(
+                key.replace("_", " "),
+                f"{m['value']:.4f}  ({m['count']}/{m['of']}, 95% CP {m['ci95'][0]:.4f}-{m['ci95'][1]:.4f})",
+            )
+    table.add_row("invalid points (not simulated)", str(summary["invalid"]))
+    table.add_row("rows resumed from the database", str(summary["resumed_rows"]))
+    console.print(table)
+    console.print(f"wrote {out / 'summary.json'}, {plot}, {out / 'campaign.sqlite'}, {out / 'counterexamples'}/")
+    bad = summary["verdicts"].get("unconfirmed", 0) + summary["verdicts"].get("missed", 0)
+    if bad:
+        err_console.print(f"warning: {bad} episodes where the simulator and FCL disagree (verdicts unconfirmed/missed)")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from dmps_verify.falsify import choose_controller, replay
+
+    try:
+        choice = choose_controller(args.controller, args.checkpoint or None)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    result = replay(args.file, choice)
+    console.print_json(json.dumps(result))
+    return 0 if result["identical"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dmps-verify", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -602,6 +700,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="docs/results")
     s.set_defaults(func=cmd_shield_check)
 
+    s = sub.add_parser("falsify", help="search spawn timings for collisions, confirmed with FCL (resumes)")
+    s.add_argument("--budget", type=int, default=10_000, help="simulated episodes")
+    s.add_argument("--sampler", default="cmaes", help="uniform, sobol, halton, cross-entropy or cmaes")
+    s.add_argument("--seed", type=int, default=0, help="sampler seed")
+    s.add_argument("--batch-size", type=int, default=64, help="points per generation, simulated at once")
+    s.add_argument("--scenario", default="dense", help="base scenario: a density (from --base-seed) or a file")
+    s.add_argument("--base-seed", type=int, default=0)
+    s.add_argument("--controller", default="policy", help="policy (default: shipped DMPS-MAPPO), a variant, scripted")
+    s.add_argument("--checkpoint", default="", help="with --controller policy: a training output folder")
+    s.add_argument("--out", default="runs/falsify", help="campaign folder; an existing one is resumed")
+    s.set_defaults(func=cmd_falsify)
+
+    s = sub.add_parser("replay", help="re-simulate a counterexample file to its identical trace")
+    s.add_argument("file")
+    s.add_argument("--controller", default="policy", help="as for falsify")
+    s.add_argument("--checkpoint", default="")
+    s.set_defaults(func=cmd_replay)
+
     s = sub.add_parser("bench", help="benchmarks (sim, dmps, safety, train)")
     s.add_argument("target", choices=("sim", "dmps", "safety", "train"))
     s.add_argument("--variants", default="all", help="bench train: comma-separated variants, or all")
@@ -647,6 +763,7 @@ def _check_args(args) -> None:
         "checkpoint_every",
         "iterations",
         "batched_calls",
+        "budget",
     ):
         v = getattr(args, name, None)
         if v is not None and v < 1:

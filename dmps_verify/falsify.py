@@ -1,0 +1,120 @@
+"""``dmps-verify falsify`` and ``dmps-verify replay``: campaigns against a controller, their plot,
+and the re-simulation of a counterexample file to its identical trace."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dmps_verify.simulate import make_controller
+from falsification.confirm import confirm
+from falsification.rollout import replay_layout
+from falsification.store import EvalRow
+from sim.config import SimConfig
+from sim.scenario import DENSITIES, Scenario, ScenarioError, generate
+
+
+@dataclass(frozen=True)
+class ControllerChoice:
+    """A controller with the name that identifies it in a campaign (a checkpoint by its sha256)."""
+
+    controller: object
+    cfg: SimConfig
+    identity: str
+
+
+def choose_controller(name: str, checkpoint: str | None) -> ControllerChoice:
+    """Builds the controller the CLI names; trained policies bring their own SimConfig."""
+    cfg = SimConfig()
+    ctl = make_controller(name, cfg, checkpoint)
+    if not hasattr(ctl, "args"):
+        return ControllerChoice(ctl, cfg, name)
+    from dmps_verify.policies import MODELS_DIR, shipped_seeds
+
+    if checkpoint:
+        folder = Path(checkpoint)
+    elif name == "policy":
+        folder = shipped_seeds("dmps", MODELS_DIR)[0]
+    else:
+        folder = shipped_seeds(name, MODELS_DIR)[0]
+    digest = json.loads((folder / "final.json").read_text())["sha256"]
+    return ControllerChoice(ctl, ctl.cfg, f"{ctl.variant}:{digest}")
+
+
+def base_scenario(spec: str, base_seed: int) -> Scenario:
+    """A density generated from ``base_seed``, or a scenario file."""
+    return generate(spec, base_seed) if spec in DENSITIES else Scenario.load(spec)
+
+
+def campaign_plot(rows: list[EvalRow], path: str | Path, title: str) -> Path:
+    """Weighted robustness of every simulated episode in evaluation order, the best so far, and the
+    confirmed collisions, vehicle-robot ones marked apart."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    valid = [r for r in rows if r.valid]
+    x = np.arange(1, len(valid) + 1)
+    w = np.array([r.weighted for r in valid])
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    ax.scatter(x, w, s=6, c="0.6", label="episode")
+    hit = np.array([r.verdict == "confirmed" for r in valid])
+    vr = np.array([r.verdict == "confirmed" and r.vr_collided for r in valid])
+    swept = np.array([r.verdict == "swept" for r in valid])
+    ax.scatter(x[hit & ~vr], w[hit & ~vr], s=10, c="tab:orange", label="FCL-confirmed collision")
+    ax.scatter(x[vr], w[vr], s=12, c="tab:red", label="... vehicle-robot")
+    if swept.any():
+        ax.scatter(x[swept], w[swept], s=14, marker="x", c="tab:purple", label="swept contact only")
+    ax.plot(x, np.minimum.accumulate(w), c="k", lw=1.2, label="best so far")
+    ax.axhline(0.0, c="k", lw=0.6, ls=":")
+    ax.set_xlabel("simulated episodes")
+    ax.set_ylabel("weighted robustness  min d / d_safe")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def replay(path: str | Path, choice: ControllerChoice) -> dict:
+    """Re-simulates a counterexample file at its recorded batch layout and re-checks it with FCL.
+
+    Returns the recorded and replayed trace digests and verdicts; ``identical`` is the verdict.
+    Raises ScenarioError when the file is no counterexample or names another controller."""
+    scen = Scenario.load(path)
+    notes = scen.notes.get("falsification")
+    if not isinstance(notes, dict) or "trace_sha256" not in notes:
+        raise ScenarioError("notes.falsification", "missing: this scenario file is not a campaign's counterexample")
+    recorded = notes["campaign"].get("controller", "")
+    if recorded != choice.identity:
+        raise ScenarioError(
+            "notes.falsification.campaign.controller",
+            f"the counterexample was found with {recorded!r}, not {choice.identity!r}",
+        )
+    rec = replay_layout(
+        scen,
+        choice.controller,
+        choice.cfg,
+        len(scen.vehicles),
+        len(scen.robots),
+        int(notes["batch_size"]),
+        int(notes["batch_row"]),
+    )
+    conf = confirm(rec)
+    digest = rec.trace_sha256()
+    return {
+        "file": str(path),
+        "recorded_sha256": notes["trace_sha256"],
+        "replayed_sha256": digest,
+        "recorded_verdict": notes["verdict"],
+        "replayed_verdict": conf.verdict,
+        "contacts": [c.to_json() for c in conf.contacts],
+        "weighted_robustness": rec.weighted,
+        "identical": digest == notes["trace_sha256"] and conf.verdict == notes["verdict"],
+    }

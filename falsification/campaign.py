@@ -1,0 +1,244 @@
+"""A falsification campaign: search a base scenario's spawn times for collisions (DESIGN.md section 9).
+
+Each generation the sampler proposes ``batch_size`` points; the valid ones are simulated as one
+batch, every episode is checked with FCL (``falsification.confirm``), and the generation's rows go
+to the campaign database before the sampler is told the objective (the weighted robustness of
+``falsification.rollout``, minimised; invalid points rank last). ``budget`` counts simulated
+episodes; invalid points are stored but not counted.
+
+Resuming replays the stored generations through the sampler, which gives the same points
+again (checked bit for bit), and simulates only what is missing. Each confirmed collision, and
+each contact found only by the swept check, is also written as a standalone scenario file whose
+``notes`` carry what a replay needs to reproduce its trace.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.stats import beta
+
+from falsification.confirm import confirm
+from falsification.rollout import Controller, rollout
+from falsification.samplers import SAMPLERS, make_sampler
+from falsification.space import SpawnSpace
+from falsification.store import CampaignError, CampaignStore, EvalRow
+from sim.config import SimConfig
+from sim.fcl_check import fcl_version
+from sim.scenario import Scenario
+
+COUNTEREXAMPLE_VERDICTS = ("confirmed", "swept")
+DB_NAME = "campaign.sqlite"
+
+
+@dataclass(frozen=True)
+class CampaignConfig:
+    """What a campaign searches, and how. Everything but ``budget`` is its identity on resume."""
+
+    budget: int = 10_000
+    """Simulated episodes in all."""
+    sampler: str = "cmaes"
+    """One of ``falsification.samplers.SAMPLERS``."""
+    seed: int = 0
+    """Seed of the sampler."""
+    batch_size: int = 64
+    """Points per generation, simulated as one batch."""
+    scenario: str = "dense"
+    """Base scenario: a density (generated from ``base_seed``) or a scenario file's path."""
+    base_seed: int = 0
+    controller: str = ""
+    """What drives the agents, as the caller names it (e.g. a checkpoint's sha256)."""
+
+    def __post_init__(self):
+        if self.budget < 1:
+            raise ValueError(f"CampaignConfig.budget must be >= 1, got {self.budget}")
+        if self.batch_size < 1:
+            raise ValueError(f"CampaignConfig.batch_size must be >= 1, got {self.batch_size}")
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"CampaignConfig.sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
+
+    def identity(self, base: Scenario) -> dict:
+        d = asdict(self)
+        d.pop("budget")
+        d["base_scenario"] = base.to_json()
+        return d
+
+
+def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Exact binomial interval for k successes in n trials."""
+    if n == 0:
+        return 0.0, 1.0
+    a = 1.0 - level
+    lo = 0.0 if k == 0 else float(beta.ppf(a / 2, k, n - k + 1))
+    hi = 1.0 if k == n else float(beta.ppf(1 - a / 2, k + 1, n - k))
+    return lo, hi
+
+
+def _row(idx, gen, member, point, scen, rec, conf) -> EvalRow:
+    if rec is None:
+        return EvalRow(
+            idx, gen, member, point.tolist(), None, None, None, None, False, False, None, [], None, None, None
+        )
+    return EvalRow(
+        idx=idx,
+        generation=gen,
+        member=member,
+        point=point.tolist(),
+        spawn_t_s=[a.spawn_t_s for a in scen.agents],
+        weighted=rec.weighted,
+        robustness_m=rec.robustness_m,
+        vr_robustness_m=rec.vr_robustness_m,
+        collided=rec.collided,
+        vr_collided=rec.vr_collided,
+        verdict=conf.verdict,
+        contacts=[c.to_json() for c in conf.contacts],
+        trace_sha256=rec.trace_sha256(),
+        batch_size=rec.batch_size,
+        batch_row=rec.row,
+    )
+
+
+def write_counterexample(row: EvalRow, space: SpawnSpace, config: CampaignConfig, out_dir: Path) -> Path:
+    """The row's episode as a standalone scenario file; ``notes`` hold what ``replay`` checks."""
+    scen = space.scenario(np.asarray(row.point))
+    notes = {
+        "falsification": {
+            "campaign": asdict(config),
+            "eval_idx": row.idx,
+            "verdict": row.verdict,
+            "contacts": row.contacts,
+            "weighted_robustness": row.weighted,
+            "robustness_m": row.robustness_m,
+            "trace_sha256": row.trace_sha256,
+            "batch_size": row.batch_size,
+            "batch_row": row.batch_row,
+            "torch_threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "python_fcl": fcl_version(),
+        }
+    }
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"ce_{row.idx:06d}.json"
+    Scenario(scen.agents, density=scen.density, seed=scen.seed, notes=notes).save(path)
+    return path
+
+
+def run_campaign(
+    config: CampaignConfig,
+    base: Scenario,
+    controller: Controller,
+    cfg: SimConfig,
+    out_dir: str | Path,
+    progress: Callable[[int, list[EvalRow]], None] | None = None,
+) -> dict:
+    """Runs (or resumes) the campaign in ``out_dir``; returns its summary (also ``summary.json``).
+
+    Args:
+        progress: called after each generation with the simulated count and all rows so far.
+    """
+    out = Path(out_dir)
+    space = SpawnSpace(base, vehicle=cfg.vehicle, robot=cfg.robot)
+    n_v, n_r = len(base.vehicles), len(base.robots)
+    versions = {"python_fcl": fcl_version(), "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+    t0 = time.perf_counter()
+    with CampaignStore(out / DB_NAME) as store:
+        store.bind(config.identity(base), versions)
+        stored: dict[tuple[int, int], EvalRow] = {(r.generation, r.member): r for r in store.rows()}
+        rows: list[EvalRow] = []
+        sampler = make_sampler(config.sampler, space.dim, config.seed)
+        simulated, gen, resumed = 0, 0, len(stored)
+        next_idx = len(stored)  # rows are numbered in evaluation order
+        while simulated < config.budget:
+            points = sampler.ask(config.batch_size)
+            todo, gen_rows = [], []
+            for m, u in enumerate(points):
+                r = stored.get((gen, m))
+                if r is not None:
+                    if r.point != u.tolist():
+                        raise CampaignError(
+                            f"{store.path}: generation {gen} point {m} differs from the stored one;"
+                            " the sampler or the library changed since this campaign ran"
+                        )
+                    gen_rows.append(r)
+                    simulated += r.valid
+                elif simulated + len([t for t in todo if t[2] is not None]) < config.budget:
+                    todo.append((m, u, space.scenario(u)))
+            valid = [t for t in todo if t[2] is not None]
+            recs = rollout([t[2] for t in valid], controller, cfg, n_v, n_r) if valid else []
+            by_member = {t[0]: rec for t, rec in zip(valid, recs, strict=True)}
+            new = []
+            for m, u, scen in todo:
+                rec = by_member.get(m)
+                new.append(_row(next_idx, gen, m, u, scen, rec, confirm(rec) if rec is not None else None))
+                next_idx += 1
+            if new:
+                store.append(new)
+                for r in new:
+                    if r.verdict in COUNTEREXAMPLE_VERDICTS:
+                        write_counterexample(r, space, config, out / "counterexamples")
+            simulated += len(valid)
+            gen_rows = sorted(gen_rows + new, key=lambda r: r.member)
+            rows.extend(gen_rows)
+            if len(gen_rows) == len(points):
+                values = np.full(len(points), math.inf)
+                for r in gen_rows:
+                    if r.weighted is not None:
+                        values[r.member] = r.weighted
+                sampler.tell(points, values)
+            gen += 1
+            if progress:
+                progress(simulated, rows)
+            if not gen_rows:
+                break  # pragma: no cover - a generation always yields at least one row
+    summary = summarize(rows, config, sampler.estimates_nominal)
+    summary["versions"] = versions
+    summary["resumed_rows"] = resumed
+    summary["elapsed_s"] = time.perf_counter() - t0
+    summary["threads"] = {"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def summarize(rows: list[EvalRow], config: CampaignConfig, estimates_nominal: bool) -> dict:
+    """Counts, the first falsification, the best episode, and (for the non-adaptive samplers) the
+    failure probability under the nominal spawn-time distribution with a Clopper-Pearson 95% interval."""
+    valid = [r for r in rows if r.valid]
+    verdicts: dict[str, int] = {}
+    for r in valid:
+        verdicts[r.verdict] = verdicts.get(r.verdict, 0) + 1
+    hits = [k for k, r in enumerate(valid) if r.verdict == "confirmed"]
+    vr_hits = [k for k, r in enumerate(valid) if r.verdict == "confirmed" and r.vr_collided]
+    best = min(valid, key=lambda r: r.weighted, default=None)
+    out = {
+        "config": asdict(config),
+        "evaluations": len(rows),
+        "simulated": len(valid),
+        "invalid": len(rows) - len(valid),
+        "verdicts": verdicts,
+        "confirmed_collisions": len(hits),
+        "confirmed_vehicle_robot": len(vr_hits),
+        "first_confirmed_at": hits[0] + 1 if hits else None,
+        "first_vehicle_robot_at": vr_hits[0] + 1 if vr_hits else None,
+        "best": None
+        if best is None
+        else {
+            "eval_idx": best.idx,
+            "weighted": best.weighted,
+            "robustness_m": best.robustness_m,
+            "verdict": best.verdict,
+        },
+    }
+    if estimates_nominal:
+        n = len(valid)
+        for key, k in (("failure_probability", len(hits)), ("vehicle_robot_failure_probability", len(vr_hits))):
+            lo, hi = clopper_pearson(k, n)
+            out[key] = {"value": k / n if n else math.nan, "count": k, "of": n, "ci95": [lo, hi]}
+    return out

@@ -1,0 +1,119 @@
+"""Exact confirmation of a campaign's collisions with python-fcl (``sim.fcl_check``).
+
+For one recorded episode, every pair of slots is checked
+- discretely, with ``fcl.collide`` on the exact boxes, at every step where both are on the map
+  and the simulator's signed distance is under ``DISCRETE_GAP_M`` (a margin far above the float32
+  error of the simulator's geometry, so FCL sees every pose the simulator could call a contact);
+- continuously (swept) over every step where neither end pose overlaps but the boxes could meet
+  in between: a box moving from pose p0 to p1 along the linear (x, y, heading) interpolation moves
+  no point by more than |c1 - c0| + r |theta1 - theta0| (r its half-diagonal), so two boxes whose
+  gap at the step's start exceeds the sum of those bounds cannot touch inside it. Only the steps
+  that pass this bound go to ``swept_collision`` (FCL's continuous check plus dense sampling).
+  ``sim.fcl_check.check_trajectory``'s disc bound passes two vehicles side by side in adjacent
+  lanes at every step, which is too slow for thousands of episodes; this bound does not.
+
+Verdicts per episode:
+- ``confirmed``: the simulator reported a collision and FCL finds a discrete contact;
+- ``swept``: FCL finds contact only between steps (tunnelling the discrete simulator misses);
+- ``unconfirmed``: the simulator reported a collision that FCL does not find (a geometry bug);
+- ``missed``: FCL finds a discrete overlap the simulator did not report (a geometry bug too);
+- ``clear``: neither finds anything.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from falsification.rollout import EpisodeRecord
+from sim.fcl_check import overlap, swept_collision
+from sim.geometry import pairwise_signed_distance
+
+DISCRETE_GAP_M = 0.05
+"""Poses whose simulated signed distance is under this are checked discretely with FCL, m."""
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One FCL contact between two agents (scenario indices, not slots)."""
+
+    step: int
+    """Pose index (discrete), or the index of the step's start pose (swept)."""
+    agent_i: int
+    agent_j: int
+    pair: str
+    """``vehicle-vehicle``, ``vehicle-robot`` or ``robot-robot``."""
+    kind: str
+    """``discrete`` or ``swept``."""
+    time_of_contact: float
+    """Fraction of the step for swept contacts, 0 for discrete ones."""
+
+    def to_json(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class Confirmation:
+    verdict: str
+    contacts: tuple[Contact, ...]
+    """The first contact of each pair and kind."""
+
+    def to_json(self) -> dict:
+        return {"verdict": self.verdict, "contacts": [c.to_json() for c in self.contacts]}
+
+
+def _pair_name(iv_i: bool, iv_j: bool) -> str:
+    if iv_i and iv_j:
+        return "vehicle-vehicle"
+    return "robot-robot" if not (iv_i or iv_j) else "vehicle-robot"
+
+
+def confirm(rec: EpisodeRecord) -> Confirmation:
+    """FCL's discrete and swept checks of one episode (module doc)."""
+    poses = torch.from_numpy(rec.poses.astype(np.float64))
+    on = rec.on_map
+    half = torch.from_numpy(rec.half.astype(np.float64))
+    sd = pairwise_signed_distance(poses[..., :2], poses[..., 2], half.expand(*poses.shape[:-1], 2)).numpy()  # (T, N, N)
+    both = on[:, :, None] & on[:, None, :]
+    radius = np.hypot(rec.half[:, 0], rec.half[:, 1]).astype(np.float64)
+    dpos = np.hypot(*np.moveaxis(np.diff(rec.poses[..., :2].astype(np.float64), axis=0), -1, 0))  # (T-1, N)
+    dhead = np.abs(np.remainder(np.diff(rec.poses[..., 2].astype(np.float64), axis=0) + math.pi, 2 * math.pi) - math.pi)
+    reach = dpos + radius * dhead  # (T-1, N): the most any point of the box moves in the step
+    n = rec.poses.shape[1]
+    iu, ju = np.triu_indices(n, 1)
+    contacts: list[Contact] = []
+    discrete_any = False
+    for i, j in zip(iu, ju, strict=True):
+        pair_on = both[:, i, j]
+        if not pair_on.any():
+            continue
+        name = _pair_name(bool(rec.is_vehicle[i]), bool(rec.is_vehicle[j]))
+        ai, aj = int(rec.slot_agent[i]), int(rec.slot_agent[j])
+        hits = [
+            t
+            for t in np.nonzero(pair_on & (sd[:, i, j] < DISCRETE_GAP_M))[0]
+            if overlap(rec.poses[t, i], rec.half[i], rec.poses[t, j], rec.half[j])
+        ]
+        if hits:
+            discrete_any = True
+            contacts.append(Contact(int(hits[0]), ai, aj, name, "discrete", 0.0))
+        hit_set = set(int(t) for t in hits)
+        steps = pair_on[:-1] & pair_on[1:] & (sd[:-1, i, j] <= reach[:, i] + reach[:, j])
+        for t in np.nonzero(steps)[0]:
+            if int(t) in hit_set or int(t) + 1 in hit_set:
+                continue
+            p_i, p_j = rec.poses[t : t + 2, i], rec.poses[t : t + 2, j]
+            r = swept_collision(p_i[0], p_i[1], rec.half[i], p_j[0], p_j[1], rec.half[j])
+            if r.collide:
+                contacts.append(Contact(int(t), ai, aj, name, "swept", r.time_of_contact))
+                break
+    if rec.collided:
+        verdict = "confirmed" if discrete_any else "unconfirmed"
+    elif discrete_any:
+        verdict = "missed"
+    else:
+        verdict = "swept" if contacts else "clear"
+    return Confirmation(verdict, tuple(contacts))

@@ -1,0 +1,171 @@
+"""Episodes of a campaign: simulated in batches, recorded in full, scored for the search.
+
+Per episode it keeps the trace (poses and status codes at every step, as simulated) and three
+robustness figures over the pairs of agents on the map (active, or at the pose where they just
+ended, so a collision pose counts):
+- ``robustness_m``: the minimum signed distance between footprints (DESIGN.md section 5), m;
+- ``vr_robustness_m``: the same over vehicle-robot pairs only, m;
+- ``weighted``: the minimum of d_ij / d_safe,ij, with the safe distances of ``sim.reward``'s pair
+  weights (3 m for a vehicle and a robot, 2 m otherwise), so a vehicle-robot gap counts as two
+  thirds of the same gap between two agents of one class. This is the search's objective
+  (minimised); it is negative exactly when two footprints overlap.
+
+A trace depends on the batch it ran in only through floating-point paths of the policy's matrix
+products (about 1e-6 m between a batch of 1 and one of 64), so each record carries its batch
+size and row, and a replay runs the same layout (``replay_layout``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from sim.config import SimConfig
+from sim.env import IntersectionEnv
+from sim.geometry import pairwise_signed_distance
+from sim.reward import pair_weights
+from sim.scenario import Scenario
+from sim.state import ACTIVE, COLLIDED, FINISHED, OFFROAD, ScenarioBatch, SimState
+
+Controller = Callable[[ScenarioBatch, SimState, torch.Tensor], torch.Tensor]
+"""Maps (batch, state, observations (B, N, O)) to actions (B, N, 2) in physical units."""
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One simulated episode of a campaign."""
+
+    poses: np.ndarray
+    """(T, N, 3) x, y, heading of every slot at every step, as simulated (float32 by default)."""
+    status: np.ndarray
+    """(T, N) status codes (``sim.state``)."""
+    is_vehicle: np.ndarray
+    """(N,) slot classes (vehicles first)."""
+    half: np.ndarray
+    """(N, 2) half extents, m."""
+    slot_agent: np.ndarray
+    """(N,) index in the scenario's ``agents`` of each slot, -1 for an unused one."""
+    robustness_m: float
+    vr_robustness_m: float
+    weighted: float
+    collided: bool
+    """The simulator ended at least one agent in a collision."""
+    vr_collided: bool
+    """... in a vehicle-robot collision."""
+    batch_size: int
+    row: int
+
+    @property
+    def on_map(self) -> np.ndarray:
+        return on_map_of(self.status)
+
+    def trace_sha256(self) -> str:
+        """Digest of the poses and status codes, bit for bit: equal digests mean identical traces."""
+        h = hashlib.sha256()
+        h.update(np.ascontiguousarray(self.poses).tobytes())
+        h.update(np.ascontiguousarray(self.status).tobytes())
+        return h.hexdigest()
+
+
+def on_map_of(status: np.ndarray) -> np.ndarray:
+    """(T, N) the slot's footprint is on the map: active, or at the pose where it just ended.
+
+    The rule of ``dmps_verify.simulate.on_map_of``, which this layer may not import (DESIGN.md section 2);
+    tests/test_falsification.py holds the two equal."""
+    ended = np.isin(status, (FINISHED, COLLIDED, OFFROAD))
+    first_end = ended & ~np.vstack((np.zeros((1, ended.shape[1]), bool), ended[:-1]))
+    return (status == ACTIVE) | first_end
+
+
+def slot_agents(scen: Scenario, n_vehicles: int, n_robots: int) -> np.ndarray:
+    """(N,) scenario agent index of each slot, as ``sim.state.build_batch`` lays agents out."""
+    out = np.full(n_vehicles + n_robots, -1, dtype=np.int64)
+    v = [k for k, a in enumerate(scen.agents) if a.kind == "vehicle"]
+    r = [k for k, a in enumerate(scen.agents) if a.kind == "robot"]
+    out[: len(v)] = v
+    out[n_vehicles : n_vehicles + len(r)] = r
+    return out
+
+
+def _robustness(
+    poses: torch.Tensor, on_map: torch.Tensor, half: torch.Tensor, is_vehicle: torch.Tensor, cfg: SimConfig
+) -> tuple[float, float, float]:
+    """(plain, vehicle-robot, weighted) minima over the pairs on the map of one trace."""
+    sd = pairwise_signed_distance(poses[..., :2], poses[..., 2], half.expand(*poses.shape[:-1], 2))  # (T, N, N)
+    both = on_map[:, :, None] & on_map[:, None, :]
+    _, d_safe = pair_weights(is_vehicle, cfg.reward, sd.dtype)
+    vr = is_vehicle[:, None] != is_vehicle[None, :]
+    inf = torch.tensor(math.inf, dtype=sd.dtype)
+    plain = torch.where(both, sd, inf).amin()
+    vr_min = torch.where(both & vr, sd, inf).amin()
+    weighted = torch.where(both, sd / d_safe, inf).amin()
+    return float(plain), float(vr_min), float(weighted)
+
+
+def rollout(
+    scenarios: list[Scenario],
+    controller: Controller,
+    cfg: SimConfig,
+    n_vehicles: int,
+    n_robots: int,
+    dtype: torch.dtype = torch.float32,
+) -> list[EpisodeRecord]:
+    """Simulates the scenarios as one batch to the end; returns one record per scenario."""
+    env = IntersectionEnv(cfg, n_vehicles, n_robots, dtype=dtype)
+    obs = env.reset(scenarios)
+    poses, status = [], []
+
+    def snap():
+        st = env.state
+        poses.append(torch.cat((st.pos_m, st.heading_rad[..., None]), -1).clone())
+        status.append(st.status.clone())
+
+    snap()
+    ends = [env.done().clone()]
+    with torch.no_grad():
+        while not bool(ends[-1].all()):
+            obs = env.step(controller(env.batch, env.state, obs)).obs
+            snap()
+            ends.append(env.done().clone())
+    p = torch.stack(poses, 1)  # (B, T, N, 3)
+    s = torch.stack(status, 1)  # (B, T, N)
+    # Each episode's trace stops at its own end, so it does not depend on the rest of the batch.
+    length = torch.stack(ends, 1).to(torch.int8).argmax(1) + 1  # (B,) first done pose, inclusive
+    half = env.batch.half_extent_m
+    iv = env.is_vehicle
+    records = []
+    for k, scen in enumerate(scenarios):
+        pk, sk = p[k, : int(length[k])], s[k, : int(length[k])].numpy()
+        plain, vr, weighted = _robustness(pk, torch.from_numpy(on_map_of(sk)), half, iv, cfg)
+        records.append(
+            EpisodeRecord(
+                poses=pk.numpy(),
+                status=sk,
+                is_vehicle=iv.numpy(),
+                half=half.numpy(),
+                slot_agent=slot_agents(scen, n_vehicles, n_robots),
+                robustness_m=plain,
+                vr_robustness_m=vr,
+                weighted=weighted,
+                collided=bool((env.state.status[k] == COLLIDED).any()),
+                vr_collided=bool(env.state.hit_vr[k].any()),
+                batch_size=len(scenarios),
+                row=k,
+            )
+        )
+    return records
+
+
+def replay_layout(
+    scen: Scenario, controller: Controller, cfg: SimConfig, n_vehicles: int, n_robots: int, batch_size: int, row: int
+) -> EpisodeRecord:
+    """Re-simulates one scenario at the batch size and row it first ran at (every row a copy of it),
+    which reproduces its trace bit for bit on the same machine and thread count."""
+    if not 0 <= row < batch_size:
+        raise ValueError(f"row {row} is outside a batch of {batch_size}")
+    return rollout([scen] * batch_size, controller, cfg, n_vehicles, n_robots)[row]

@@ -1,0 +1,90 @@
+"""The search space of a falsification campaign: the spawn times of a base scenario's agents.
+
+A point is a vector ``u`` in the unit cube [0, 1]^D, one coordinate per agent (D = agents of the
+base scenario, in its order); coordinate k maps to the spawn time ``u_k * t_max``. Routes,
+directions and initial speeds stay those of the base scenario (DESIGN.md section 9).
+
+Spawn times drawn independently often put two agents of the same entry too close: the scenario
+format rejects an agent that would spawn inside an earlier one still at its entry (93% of uniform
+draws over a dense scenario). So the map from ``u`` to a scenario repairs that one way, in spawn
+order: an agent whose entry (route and direction) was taken by an earlier agent at time t_i waits
+for the headway that agent needs to clear it at its initial speed,
+
+    t_j >= t_i + (L + margin) / v_i,
+
+and a repaired time past ``t_max`` makes the point invalid. The repaired scenario is validated
+in full, so any remaining conflict (between different entries) also makes the point invalid.
+The repair is deterministic, so a point always names the same episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.config import RobotParams, VehicleParams
+from sim.map import IntersectionMap, arterial_map
+from sim.scenario import SPAWN_T_MAX_S, Scenario, ScenarioError
+
+HEADWAY_MARGIN_M = 0.1
+"""Clear gap added to the bumper-to-bumper headway of two agents of one entry, m."""
+
+
+@dataclass(frozen=True)
+class SpawnSpace:
+    """Spawn times of ``base``'s agents, bounded to [0, ``t_max_s``]."""
+
+    base: Scenario
+    t_max_s: float = SPAWN_T_MAX_S
+    """Latest spawn time, s (the scenario format's bound)."""
+    vehicle: VehicleParams = dataclasses.field(default_factory=VehicleParams)
+    robot: RobotParams = dataclasses.field(default_factory=RobotParams)
+    world: IntersectionMap = dataclasses.field(default_factory=arterial_map)
+
+    def __post_init__(self):
+        if not 0.0 < self.t_max_s <= SPAWN_T_MAX_S:
+            raise ValueError(f"SpawnSpace.t_max_s must be in (0, {SPAWN_T_MAX_S:g}], got {self.t_max_s}")
+
+    @property
+    def dim(self) -> int:
+        return len(self.base.agents)
+
+    def spawn_times(self, u: np.ndarray) -> np.ndarray | None:
+        """(D,) repaired spawn times, s, rounded to 1 ms; None when the repair runs past ``t_max_s``."""
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (self.dim,):
+            raise ValueError(f"a point of this space has shape ({self.dim},), got {u.shape}")
+        if not np.all(np.isfinite(u)):
+            raise ValueError("a point must be finite")
+        t = np.round(np.clip(u, 0.0, 1.0) * self.t_max_s, 3)
+        free_at: dict[tuple[str, int, int], float] = {}  # entry -> earliest time the next agent may enter
+        for k in sorted(range(self.dim), key=lambda k: (t[k], k)):
+            a = self.base.agents[k]
+            entry = (a.kind, a.route, a.direction)
+            if entry in free_at and t[k] < free_at[entry]:
+                t[k] = math.ceil(free_at[entry] * 1000.0) / 1000.0
+            if t[k] > self.t_max_s:
+                return None
+            free_at[entry] = t[k] + self._headway_s(a)
+        return t
+
+    def _headway_s(self, a) -> float:
+        """Time the agent needs at its initial speed to clear its entry for a follower of its class
+        (one entry serves one class, so leader and follower have the same length L)."""
+        length = self.vehicle.length_m if a.kind == "vehicle" else self.robot.length_m
+        return (length + HEADWAY_MARGIN_M) / a.speed_mps if a.speed_mps > 0.0 else math.inf
+
+    def scenario(self, u: np.ndarray) -> Scenario | None:
+        """The valid scenario a point names, or None when it has none."""
+        t = self.spawn_times(u)
+        if t is None:
+            return None
+        agents = tuple(dataclasses.replace(a, spawn_t_s=float(tk)) for a, tk in zip(self.base.agents, t, strict=True))
+        scen = Scenario(agents, density=self.base.density, seed=self.base.seed)
+        try:
+            return scen.validate(self.world, self.vehicle, self.robot)
+        except ScenarioError:
+            return None
