@@ -1,9 +1,10 @@
 """Episodes of a campaign: simulated in batches, recorded in full, scored for the search.
 
 Per episode it keeps the trace (poses and status codes at every step, as simulated) and three
-robustness figures over the pairs of agents on the map (active, or at the pose where they just
-ended, so a collision pose counts):
-- ``robustness_m``: the minimum signed distance between footprints (DESIGN.md section 5), m;
+robustness figures over the pairs of agents that acted in a step, at the poses the step produced
+(collision poses included, spawn poses only once the agent has moved: the rule of the simulator's
+own ``min_distance_m``, so ``robustness_m`` is DESIGN.md section 5's robustness, one definition):
+- ``robustness_m``: the minimum signed distance between footprints, m;
 - ``vr_robustness_m``: the same over vehicle-robot pairs only, m;
 - ``weighted``: the minimum of d_ij / d_safe,ij, with the safe distances of ``sim.reward``'s pair
   weights (3 m for a vehicle and a robot, 2 m otherwise), so a vehicle-robot gap counts as two
@@ -82,6 +83,11 @@ def on_map_of(status: np.ndarray) -> np.ndarray:
     return (status == ACTIVE) | first_end
 
 
+def acted_of(status: np.ndarray) -> np.ndarray:
+    """(T, N) the slot acted in the step that produced pose t (active at pose t - 1; never at pose 0)."""
+    return np.vstack((np.zeros((1, status.shape[1]), bool), status[:-1] == ACTIVE))
+
+
 def slot_agents(scen: Scenario, n_vehicles: int, n_robots: int) -> np.ndarray:
     """(N,) scenario agent index of each slot, as ``sim.state.build_batch`` lays agents out."""
     out = np.full(n_vehicles + n_robots, -1, dtype=np.int64)
@@ -93,11 +99,11 @@ def slot_agents(scen: Scenario, n_vehicles: int, n_robots: int) -> np.ndarray:
 
 
 def _robustness(
-    poses: torch.Tensor, on_map: torch.Tensor, half: torch.Tensor, is_vehicle: torch.Tensor, cfg: SimConfig
+    poses: torch.Tensor, acted: torch.Tensor, half: torch.Tensor, is_vehicle: torch.Tensor, cfg: SimConfig
 ) -> tuple[float, float, float]:
-    """(plain, vehicle-robot, weighted) minima over the pairs on the map of one trace."""
+    """(plain, vehicle-robot, weighted) minima over the pairs that acted, of one trace."""
     sd = pairwise_signed_distance(poses[..., :2], poses[..., 2], half.expand(*poses.shape[:-1], 2))  # (T, N, N)
-    both = on_map[:, :, None] & on_map[:, None, :]
+    both = acted[:, :, None] & acted[:, None, :]
     _, d_safe = pair_weights(is_vehicle, cfg.reward, sd.dtype)
     vr = is_vehicle[:, None] != is_vehicle[None, :]
     inf = torch.tensor(math.inf, dtype=sd.dtype)
@@ -141,7 +147,7 @@ def rollout(
     records = []
     for k, scen in enumerate(scenarios):
         pk, sk = p[k, : int(length[k])], s[k, : int(length[k])].numpy()
-        plain, vr, weighted = _robustness(pk, torch.from_numpy(on_map_of(sk)), half, iv, cfg)
+        plain, vr, weighted = _robustness(pk, torch.from_numpy(acted_of(sk)), half, iv, cfg)
         records.append(
             EpisodeRecord(
                 poses=pk.numpy(),
