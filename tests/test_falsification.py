@@ -1,0 +1,291 @@
+"""The falsification engine: search space, samplers, robustness, FCL confirmation, campaigns, CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import falsification.campaign as campaign_mod
+from controllers.scripted import scripted_action
+from dmps_verify.cli import main
+from dmps_verify.simulate import on_map_of as simulate_on_map_of
+from dmps_verify.simulate import run_episodes
+from falsification.campaign import CampaignConfig, clopper_pearson, run_campaign
+from falsification.confirm import confirm
+from falsification.rollout import EpisodeRecord, on_map_of, rollout
+from falsification.samplers import SAMPLERS, make_sampler
+from falsification.space import HEADWAY_MARGIN_M, SpawnSpace
+from falsification.store import CampaignError
+from sim.config import RobotParams, SimConfig
+from sim.scenario import AgentSpec, Scenario, generate
+from sim.state import ACTIVE, COLLIDED, FINISHED, WAITING
+
+CFG = SimConfig()
+
+
+def scripted(batch, state, obs):
+    return scripted_action(batch, state, CFG)
+
+
+# ---- search space -------------------------------------------------------------------------------
+
+
+def test_repair_gives_the_follower_its_headway():
+    # Two robots entering corridor 0 in one direction, the first at 1.0 m/s: at u = (0.1, 0.12) they
+    # are due at 1.0 s and 1.2 s; the second waits for the first to clear its own length plus the
+    # margin, (0.7 + 0.1) m / 1.0 m/s = 0.8 s, so it enters at 1.8 s. The vehicle is untouched.
+    base = Scenario(
+        (
+            AgentSpec("robot", 0.0, 0, 1, 1.0),
+            AgentSpec("robot", 5.0, 0, 1, 1.2),
+            AgentSpec("vehicle", 0.0, 0, 1, 10.0),
+        )
+    ).validate()
+    space = SpawnSpace(base)
+    t = space.spawn_times(np.array([0.1, 0.12, 0.5]))
+    assert RobotParams().length_m == 0.7 and HEADWAY_MARGIN_M == 0.1
+    np.testing.assert_allclose(t, [1.0, 1.8, 5.0])
+    assert space.scenario(np.array([0.1, 0.12, 0.5])).agents[1].spawn_t_s == pytest.approx(1.8)
+    # The follower pushed past the 10 s bound: no valid episode.
+    assert space.scenario(np.array([0.99, 0.995, 0.5])) is None
+
+
+@settings(max_examples=60)
+@given(seed=st.integers(0, 50), u=st.lists(st.floats(0.0, 1.0), min_size=25, max_size=25))
+def test_every_point_names_a_valid_scenario_or_none(seed, u):
+    base = generate("dense", seed)
+    space = SpawnSpace(base)
+    scen = space.scenario(np.array(u))
+    if scen is None:
+        return
+    scen.validate()  # raises on any spawn overlap or bound
+    for a, b in zip(scen.agents, base.agents, strict=True):
+        assert (a.kind, a.route, a.direction, a.speed_mps) == (b.kind, b.route, b.direction, b.speed_mps)
+        assert 0.0 <= a.spawn_t_s <= 10.0
+    assert space.scenario(np.array(u)) == scen  # deterministic
+
+
+def test_space_rejects_a_point_of_the_wrong_shape():
+    with pytest.raises(ValueError, match="shape"):
+        SpawnSpace(generate("light", 0)).spawn_times(np.zeros(3))
+
+
+# ---- samplers -----------------------------------------------------------------------------------
+
+
+def _sphere(x):
+    return ((x - np.linspace(0.2, 0.8, x.shape[-1])) ** 2).sum(-1)
+
+
+def _search(name, generations=30, pop=32, dim=10, seed=0):
+    s = make_sampler(name, dim, seed)
+    asked, best = [], math.inf
+    for _ in range(generations):
+        x = s.ask(pop)
+        v = _sphere(x)
+        s.tell(x, v)
+        asked.append(x)
+        best = min(best, float(v.min()))
+    return np.concatenate(asked), best
+
+
+@pytest.mark.parametrize("name", SAMPLERS)
+def test_samplers_are_seeded_and_stay_in_the_cube(name):
+    a, _ = _search(name, generations=5)
+    b, _ = _search(name, generations=5)
+    c, _ = _search(name, generations=5, seed=1)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert a.min() >= 0.0 and a.max() <= 1.0
+
+
+def test_adaptive_samplers_find_the_minimum_random_ones_do_not():
+    # 960 points on a 10-D quadratic with minimum 0: uniform search gets about 0.1, both adaptive
+    # samplers under 1e-3 (measured 3.7e-4 and 3.0e-4).
+    uniform = _search("uniform")[1]
+    assert uniform > 0.03
+    assert _search("cross-entropy")[1] < 0.01
+    assert _search("cmaes")[1] < 0.01
+
+
+def test_adaptive_samplers_accept_points_without_an_episode():
+    for name in ("cross-entropy", "cmaes"):
+        s = make_sampler(name, 4, 0)
+        for _ in range(3):
+            x = s.ask(8)
+            v = _sphere(x)
+            v[::3] = math.inf
+            s.tell(x, v)
+        assert np.all(np.isfinite(s.ask(8)))
+
+
+def test_clopper_pearson_golden_values():
+    # FIELD_NOTES.md: 10 in 10,000 gives [4.8e-4, 1.84e-3]. With none, the two-sided upper bound is
+    # 1 - 0.025^(1/n) = 3.69e-4 (the one-sided "rule of three" 3/n is 3.0e-4).
+    lo, hi = clopper_pearson(10, 10_000)
+    assert lo == pytest.approx(4.8e-4, rel=0.01) and hi == pytest.approx(1.84e-3, rel=0.01)
+    assert clopper_pearson(0, 10_000) == (0.0, pytest.approx(1 - 0.025 ** (1 / 10_000)))
+    assert clopper_pearson(5, 5)[1] == 1.0
+
+
+# ---- rollouts and robustness ---------------------------------------------------------------------
+
+
+def test_on_map_rule_is_the_episode_runners():
+    rng = np.random.default_rng(0)
+    status = rng.choice([WAITING, ACTIVE, FINISHED, COLLIDED, 4, 5], size=(40, 7)).astype(np.int8)
+    np.testing.assert_array_equal(on_map_of(status), simulate_on_map_of(status))
+
+
+def test_robustness_is_the_simulators_and_traces_do_not_depend_on_the_batch():
+    scens = [generate("medium", k) for k in range(4)]
+    recs = rollout(scens, scripted, CFG, 6, 9)
+    ref = run_episodes(scens, scripted, CFG, batch_size=4).outcomes.robustness_m
+    np.testing.assert_array_equal([r.robustness_m for r in recs], ref)
+    for r in recs:
+        # weighted = min d / d_safe with d_safe in {2, 3} m, so it is at most the plain minimum's ratio
+        # (in float32, the simulator's arithmetic)
+        d = np.float32(r.robustness_m)
+        assert r.weighted <= max(d / np.float32(2.0), d / np.float32(3.0))
+        assert r.vr_robustness_m >= r.robustness_m
+    alone = rollout([scens[2]], scripted, CFG, 6, 9)[0]
+    assert alone.trace_sha256() == recs[2].trace_sha256()
+    # Each trace stops at its own episode's end: someone still waits or drives one pose before it.
+    for r in recs:
+        assert len(r.poses) == CFG.max_steps + 1 or np.isin(r.status[-2], (WAITING, ACTIVE)).any()
+        assert len(r.poses) == CFG.max_steps + 1 or not np.isin(r.status[-1], (WAITING, ACTIVE)).any()
+
+
+# ---- FCL confirmation ----------------------------------------------------------------------------
+
+
+def _record(xs_vehicle, status_vehicle, collided):
+    """A vehicle (slot 0) driving along y = 0 through a robot standing at the origin (slot 1)."""
+    t = len(xs_vehicle)
+    poses = np.zeros((t, 2, 3), np.float32)
+    poses[:, 0, 0] = xs_vehicle
+    status = np.stack([status_vehicle, [ACTIVE] * t], 1).astype(np.int8)
+    return EpisodeRecord(
+        poses=poses,
+        status=status,
+        is_vehicle=np.array([True, False]),
+        half=np.array([[2.35, 0.95], [0.35, 0.3]], np.float32),
+        slot_agent=np.array([0, 1]),
+        robustness_m=math.nan,
+        vr_robustness_m=math.nan,
+        weighted=math.nan,
+        collided=collided,
+        vr_collided=collided,
+        batch_size=1,
+        row=0,
+    )
+
+
+def test_confirm_verdicts():
+    # Tunnelling: x = -6 -> +6 in one step; neither pose overlaps (gap 6 - 2.35 - 0.35 = 3.3 m), the sweep does.
+    swept = confirm(_record([-6.0, 6.0], [ACTIVE, ACTIVE], collided=False))
+    assert swept.verdict == "swept" and swept.contacts[0].kind == "swept"
+    assert swept.contacts[0].pair == "vehicle-robot" and 0.0 < swept.contacts[0].time_of_contact < 1.0
+    # Overlap at the second pose, reported by the simulator.
+    hit = confirm(_record([-6.0, -2.0], [ACTIVE, COLLIDED], collided=True))
+    assert hit.verdict == "confirmed" and hit.contacts[0].kind == "discrete" and hit.contacts[0].step == 1
+    # The same overlap, not reported: the simulator missed it.
+    assert confirm(_record([-6.0, -2.0], [ACTIVE, ACTIVE], collided=False)).verdict == "missed"
+    # A reported collision with the boxes 1.5 m apart: FCL does not confirm it.
+    assert confirm(_record([-6.0, -4.2], [ACTIVE, COLLIDED], collided=True)).verdict == "unconfirmed"
+    # Slow and apart: nothing.
+    assert confirm(_record([-6.0, -5.9], [ACTIVE, ACTIVE], collided=False)).verdict == "clear"
+
+
+# ---- campaigns ----------------------------------------------------------------------------------
+
+
+def _config(**kw):
+    base = {"budget": 8, "batch_size": 4, "sampler": "cmaes", "scenario": "light", "base_seed": 3}
+    return CampaignConfig(**{**base, "controller": "scripted", **kw})
+
+
+BASE = generate("light", 3)
+
+
+def _rows(path):
+    with sqlite3.connect(path / "campaign.sqlite") as db:
+        return list(
+            db.execute("SELECT generation, member, point, spawn_t_s, weighted, verdict, trace_sha256 FROM evals")
+        )
+
+
+def test_a_resumed_campaign_equals_an_uninterrupted_one(tmp_path, monkeypatch):
+    simulated = []
+    real = campaign_mod.rollout
+
+    def counting(scens, *a, **k):
+        simulated.append(len(scens))
+        return real(scens, *a, **k)
+
+    monkeypatch.setattr(campaign_mod, "rollout", counting)
+    whole = run_campaign(_config(budget=10), BASE, scripted, CFG, tmp_path / "a")
+    assert sum(simulated) == 10 == whole["simulated"]
+    simulated.clear()
+    run_campaign(_config(budget=6), BASE, scripted, CFG, tmp_path / "b")
+    again = run_campaign(_config(budget=10), BASE, scripted, CFG, tmp_path / "b")
+    assert sum(simulated) == 10  # 6, then only the 4 missing: nothing simulated twice
+    assert again["resumed_rows"] == 6
+    assert sorted(_rows(tmp_path / "a")) == sorted(_rows(tmp_path / "b"))
+    assert json.loads((tmp_path / "a" / "summary.json").read_text())["simulated"] == 10
+
+
+def test_a_campaign_refuses_other_settings_and_a_changed_store(tmp_path):
+    run_campaign(_config(), BASE, scripted, CFG, tmp_path)
+    with pytest.raises(CampaignError, match="sampler"):
+        run_campaign(_config(sampler="uniform"), BASE, scripted, CFG, tmp_path)
+    with sqlite3.connect(tmp_path / "campaign.sqlite") as db:
+        db.execute("UPDATE evals SET point = '[0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5]' WHERE idx = 5")
+    with pytest.raises(CampaignError, match="differs from the stored one"):
+        run_campaign(_config(budget=12), BASE, scripted, CFG, tmp_path)
+
+
+def test_uniform_campaign_estimates_the_failure_probability(tmp_path):
+    s = run_campaign(_config(sampler="uniform"), BASE, scripted, CFG, tmp_path)
+    fp = s["failure_probability"]
+    assert fp["of"] == s["simulated"] == 8
+    assert fp["count"] == s["confirmed_collisions"] == s["verdicts"].get("confirmed", 0)
+    assert fp["ci95"][0] <= fp["value"] <= fp["ci95"][1]
+    assert "failure_probability" not in run_campaign(_config(), BASE, scripted, CFG, tmp_path / "cma")
+
+
+# ---- CLI ------------------------------------------------------------------------------------------
+
+
+def test_cli_falsify_then_replay_to_the_identical_trace(tmp_path, capsys):
+    out = tmp_path / "camp"
+    args = ["falsify", "--budget", "8", "--batch-size", "4", "--scenario", "light", "--base-seed", "3"]
+    assert main([*args, "--controller", "scripted", "--sampler", "uniform", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    files = sorted((out / "counterexamples").glob("ce_*.json"))
+    assert len(files) == summary["verdicts"].get("confirmed", 0) + summary["verdicts"].get("swept", 0) >= 1
+    assert (out / "campaign.png").stat().st_size > 0
+    capsys.readouterr()
+    assert main(["replay", str(files[0]), "--controller", "scripted"]) == 0
+    replayed = json.loads(capsys.readouterr().out)
+    assert replayed["identical"] and replayed["replayed_verdict"] == "confirmed"
+    # Another controller, or a file that is no counterexample: exit 2 with one line.
+    assert main(["replay", str(files[0]), "--controller", "zero"]) == 2
+    plain = tmp_path / "plain.json"
+    BASE.save(plain)
+    assert main(["replay", str(plain), "--controller", "scripted"]) == 2
+    assert main([*args, "--controller", "scripted", "--sampler", "halton", "--out", str(out)]) == 2
+    assert "holds a campaign with sampler" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bad", [["--budget", "0"], ["--sampler", "bogus"], ["--controller", "nope"]])
+def test_cli_falsify_rejects_bad_arguments(tmp_path, bad, capsys):
+    assert main(["falsify", "--scenario", "light", "--out", str(tmp_path / "x"), *bad]) == 2
+    assert capsys.readouterr().err.startswith("error:")
+    assert not (tmp_path / "x").exists()
