@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from dmps_verify.simulate import make_controller
 from falsification.confirm import confirm
@@ -83,7 +84,8 @@ def campaign_plot(rows: list[EvalRow], path: str | Path, title: str) -> Path:
 
 
 def replay(path: str | Path, choice: ControllerChoice) -> dict:
-    """Re-simulates a counterexample file at its recorded batch layout and re-checks it with FCL.
+    """Re-simulates a counterexample file at its recorded batch layout and torch thread count, and
+    re-checks it with FCL.
 
     Returns the recorded and replayed trace digests and verdicts; ``identical`` is the verdict.
     Raises ScenarioError when the file is no counterexample or names another controller."""
@@ -97,15 +99,20 @@ def replay(path: str | Path, choice: ControllerChoice) -> dict:
             "notes.falsification.campaign.controller",
             f"the counterexample was found with {recorded!r}, not {choice.identity!r}",
         )
-    rec = replay_layout(
-        scen,
-        choice.controller,
-        choice.cfg,
-        len(scen.vehicles),
-        len(scen.robots),
-        int(notes["batch_size"]),
-        int(notes["batch_row"]),
-    )
+    threads = torch.get_num_threads()
+    torch.set_num_threads(int(notes.get("torch_threads", threads)))  # the matrix products' partition
+    try:
+        rec = replay_layout(
+            scen,
+            choice.controller,
+            choice.cfg,
+            len(scen.vehicles),
+            len(scen.robots),
+            int(notes["batch_size"]),
+            int(notes["batch_row"]),
+        )
+    finally:
+        torch.set_num_threads(threads)
     conf = confirm(rec)
     digest = rec.trace_sha256()
     return {
