@@ -425,7 +425,6 @@ def _load_compare_policy(checkpoint_dir: str | None):
 
 
 def cmd_compare(args) -> int:
-    import numpy as np
     from rich.progress import Progress
 
     from controllers.variants import variant_spec
@@ -438,30 +437,17 @@ def cmd_compare(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.episodes:
-        rows, summaries = [], []
         with Progress(console=err_console, transient=True) as bar:
             task = bar.add_task("critical states", total=args.max_states)
-            for e in range(args.episodes):
-                scen = generate(args.scenario if args.scenario in DENSITIES else "dense", args.seed + e)
-                rec = cmp.record_episode(scen, policy)
-                crit = cmp.critical_states(rec, policy)
-                pre = cmp.pre_collision_states(rec)
-                quota = max(1, -(-args.max_states // args.episodes))
-                # Up to half the quota before real collisions, the rest spread over the others.
-                pick = (
-                    [pre[k] for k in np.linspace(0, len(pre) - 1, min(quota // 2, len(pre))).astype(int)] if pre else []
-                )
-                rest = [c for c in crit if c not in set(pick)]
-                n_rest = min(quota - len(pick), len(rest))
-                pick += [rest[k] for k in np.linspace(0, len(rest) - 1, n_rest).astype(int)] if n_rest else []
-                pre_set = set(pre)
-                for t, i in pick:
-                    if len(rows) >= args.max_states:
-                        break
-                    source = "pre-collision" if (t, i) in pre_set else "critical"
-                    rows.append(cmp.sweep_row(args.seed + e, cmp.compare_state(rec, policy, t, i), source))
-                    bar.update(task, completed=len(rows))
-                summaries.append({"critical": len(crit), "pre_collision": len(pre)})
+            density = args.scenario if args.scenario in DENSITIES else "dense"
+            labels = [args.seed + e for e in range(args.episodes)]
+            rows, summaries = cmp.sweep(
+                [generate(density, k) for k in labels],
+                labels,
+                policy,
+                args.max_states,
+                lambda n: bar.update(task, completed=n),
+            )
         summary = cmp.write_sweep(rows, out)
         summary.update(
             {"episodes": args.episodes, "critical_states_found": summaries, "checkpoint": str(args.checkpoint or "")}
@@ -548,6 +534,11 @@ def cmd_falsify(args) -> int:
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    if args.divergence_episodes:
+        from controllers.variants import variant_spec
+
+        if not (hasattr(choice.controller, "variant") and variant_spec(choice.controller.variant).uses_dmps_model):
+            raise UsageError("--divergence-episodes needs a DMPS policy as the controller")
     out = Path(args.out)
     columns = (
         TextColumn("[progress.description]{task.description}"),
@@ -600,6 +591,28 @@ def cmd_falsify(args) -> int:
     table.add_row("rows resumed from the database", str(summary["resumed_rows"]))
     console.print(table)
     console.print(f"wrote {out / 'summary.json'}, {plot}, {out / 'campaign.sqlite'}, {out / 'counterexamples'}/")
+    if args.divergence_episodes:
+        from dmps_verify.falsify import divergence_stage
+        from falsification.space import SpawnSpace
+
+        with CampaignStore(out / "campaign.sqlite") as store:
+            rows = store.rows()
+        with Progress(*columns, console=err_console, transient=True) as bar:
+            task = bar.add_task("divergence: critical states", total=args.divergence_states)
+            div = divergence_stage(
+                rows,
+                SpawnSpace(base, vehicle=choice.cfg.vehicle, robot=choice.cfg.robot),
+                choice.controller,
+                args.divergence_episodes,
+                args.divergence_states,
+                out / "divergence",
+                lambda n: bar.update(task, completed=n),
+            )
+        console.print(
+            f"divergence over {div['mpc_feasible']} MPC-feasible states of {len(div['episodes'])} episodes: "
+            f"median ||a_d - a*|| {div['median_dmps_to_mpc']}, classes {div['classification']}"
+        )
+        console.print(f"wrote {out / 'divergence'}/sweep.csv, sweep_summary.png, sweep_summary.json")
     bad = summary["verdicts"].get("unconfirmed", 0) + summary["verdicts"].get("missed", 0)
     if bad:
         err_console.print(f"warning: {bad} episodes where the simulator and FCL disagree (verdicts unconfirmed/missed)")
@@ -710,6 +723,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--controller", default="policy", help="policy (default: shipped DMPS-MAPPO), a variant, scripted")
     s.add_argument("--checkpoint", default="", help="with --controller policy: a training output folder")
     s.add_argument("--out", default="runs/falsify", help="campaign folder; an existing one is resumed")
+    s.add_argument(
+        "--divergence-episodes",
+        type=int,
+        default=0,
+        help="then compare DMPS with the MPC-optimal action on the critical states of the K least robust episodes",
+    )
+    s.add_argument("--divergence-states", type=int, default=60, help="states the divergence stage compares in all")
     s.set_defaults(func=cmd_falsify)
 
     s = sub.add_parser("replay", help="re-simulate a counterexample file to its identical trace")
@@ -764,10 +784,13 @@ def _check_args(args) -> None:
         "iterations",
         "batched_calls",
         "budget",
+        "divergence_states",
     ):
         v = getattr(args, name, None)
         if v is not None and v < 1:
             raise ScenarioError(f"--{name.replace('_', '-')}", f"must be >= 1, got {v}")
+    if getattr(args, "divergence_episodes", 0) < 0:
+        raise ScenarioError("--divergence-episodes", f"must be >= 0, got {args.divergence_episodes}")
     if getattr(args, "warmup", None) is not None and args.warmup < 0:
         raise ScenarioError("--warmup", f"must be >= 0, got {args.warmup}")
 

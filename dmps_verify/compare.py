@@ -304,6 +304,37 @@ def pre_collision_states(rec: Recording, lead_steps=(5, 10, 15)) -> list:
     return out
 
 
+def pick_states(crit: list, pre: list, quota: int) -> list:
+    """Up to ``quota`` states of one episode: up to half of them spread over the pre-collision states,
+    the rest spread over the other critical states."""
+    pick = [pre[k] for k in np.linspace(0, len(pre) - 1, min(quota // 2, len(pre))).astype(int)] if pre else []
+    rest = [c for c in crit if c not in set(pick)]
+    n_rest = min(quota - len(pick), len(rest))
+    return pick + ([rest[k] for k in np.linspace(0, len(rest) - 1, n_rest).astype(int)] if n_rest else [])
+
+
+def sweep(scenarios: list, labels: list[int], policy, max_states: int, progress=None) -> tuple[list[dict], list[dict]]:
+    """The sweep rows over the critical states of each scenario's episode (``max_states`` in all, an
+    equal quota per episode), and per episode the counts of states found. ``labels`` name the episodes
+    in the rows; ``progress`` is called with the number of rows so far."""
+    rows, found = [], []
+    quota = max(1, -(-max_states // max(len(scenarios), 1)))
+    for label, scen in zip(labels, scenarios, strict=True):
+        rec = record_episode(scen, policy)
+        crit = critical_states(rec, policy)
+        pre = pre_collision_states(rec)
+        pre_set = set(pre)
+        for t, i in pick_states(crit, pre, quota):
+            if len(rows) >= max_states:
+                break
+            source = "pre-collision" if (t, i) in pre_set else "critical"
+            rows.append(sweep_row(label, compare_state(rec, policy, t, i), source))
+            if progress:
+                progress(len(rows))
+        found.append({"critical": len(crit), "pre_collision": len(pre)})
+    return rows, found
+
+
 SWEEP_FIELDS = (
     "episode",
     "source",

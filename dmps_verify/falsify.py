@@ -125,3 +125,40 @@ def replay(path: str | Path, choice: ControllerChoice) -> dict:
         "weighted_robustness": rec.weighted,
         "identical": digest == notes["trace_sha256"] and conf.verdict == notes["verdict"],
     }
+
+
+def divergence_stage(
+    rows: list[EvalRow], space, policy, episodes: int, max_states: int, out: str | Path, progress=None
+) -> dict:
+    """The second stage of the divergence search (DESIGN.md section 9): the campaign's cheap rollouts
+    ranked the episodes by weighted robustness; over the ``episodes`` most critical of them, the
+    critical and pre-collision states (``dmps_verify.compare``) are compared with the MPC-optimal
+    safe action (multi-start NMPC), ``max_states`` states in all.
+
+    Writes ``sweep.csv``, ``sweep_summary.png`` and ``sweep_summary.json`` to ``out``; the summary
+    adds the campaign rows the episodes came from and the states where DMPS lies farthest from the MPC.
+    """
+    from dmps_verify import compare as cmp
+
+    ranked = sorted((r for r in rows if r.valid), key=lambda r: (r.weighted, r.idx))[:episodes]
+    scenarios = [space.scenario(np.asarray(r.point)) for r in ranked]
+    labels = [r.idx for r in ranked]
+    states, found = cmp.sweep(scenarios, labels, policy, max_states, progress)
+    out = Path(out)
+    summary = cmp.write_sweep(states, out)
+    feasible = [s for s in states if s["safe_mpc"]]
+    farthest = sorted(feasible, key=lambda s: -s["dmps_to_mpc"])[:5]
+    summary.update(
+        {
+            "episodes": [
+                {"eval_idx": r.idx, "weighted": r.weighted, "verdict": r.verdict, **f}
+                for r, f in zip(ranked, found, strict=True)
+            ],
+            "farthest": [
+                {k: s[k] for k in ("episode", "t_s", "agent", "kind", "classification", "dmps_to_mpc", "cbf_to_mpc")}
+                for s in farthest
+            ],
+        }
+    )
+    (out / "sweep_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary

@@ -14,6 +14,9 @@ from hypothesis import strategies as st
 import falsification.campaign as campaign_mod
 from controllers.scripted import scripted_action
 from dmps_verify.cli import main
+from dmps_verify.compare import pick_states
+from dmps_verify.falsify import divergence_stage
+from dmps_verify.policies import default_policy
 from dmps_verify.simulate import on_map_of as simulate_on_map_of
 from dmps_verify.simulate import run_episodes
 from falsification.campaign import CampaignConfig, clopper_pearson, run_campaign
@@ -21,7 +24,7 @@ from falsification.confirm import confirm
 from falsification.rollout import EpisodeRecord, on_map_of, rollout
 from falsification.samplers import SAMPLERS, make_sampler
 from falsification.space import HEADWAY_MARGIN_M, SpawnSpace
-from falsification.store import CampaignError
+from falsification.store import CampaignError, CampaignStore
 from sim.config import RobotParams, SimConfig
 from sim.scenario import AgentSpec, Scenario, generate
 from sim.state import ACTIVE, COLLIDED, FINISHED, WAITING
@@ -289,3 +292,38 @@ def test_cli_falsify_rejects_bad_arguments(tmp_path, bad, capsys):
     assert main(["falsify", "--scenario", "light", "--out", str(tmp_path / "x"), *bad]) == 2
     assert capsys.readouterr().err.startswith("error:")
     assert not (tmp_path / "x").exists()
+
+
+# ---- divergence stage ------------------------------------------------------------------------------
+
+
+def test_pick_states_spreads_half_the_quota_over_pre_collision_states():
+    pre = [(t, 0) for t in range(10)]
+    crit = [(t, 1) for t in range(100, 110)] + pre[:3]
+    # quota 5: 2 pre-collision states at linspace(0, 9, 2) -> t 0 and 9, then 3 of the 11 others at
+    # linspace(0, 10, 3) -> indices 0, 5, 10 of [(100..109, 1), (1, 0), (2, 0)] (t 0 is taken).
+    assert pick_states(crit, pre, 5) == [(0, 0), (9, 0), (100, 1), (105, 1), (2, 0)]
+    assert pick_states(crit, [], 2) == [(100, 1), (2, 0)]
+
+
+def test_divergence_stage_compares_the_least_robust_episodes(tmp_path):
+    run_campaign(_config(budget=4, sampler="uniform"), BASE, scripted, CFG, tmp_path)
+    with CampaignStore(tmp_path / "campaign.sqlite") as store:
+        rows = store.rows()
+    policy = default_policy()
+    space = SpawnSpace(BASE, vehicle=policy.cfg.vehicle, robot=policy.cfg.robot)
+    s = divergence_stage(rows, space, policy, 1, 2, tmp_path / "div")
+    least = min(rows, key=lambda r: r.weighted)
+    assert [e["eval_idx"] for e in s["episodes"]] == [least.idx]
+    assert s["states"] == 2
+    with open(tmp_path / "div" / "sweep.csv") as fh:
+        lines = fh.read().splitlines()
+    assert len(lines) == 3 and all(line.startswith(f"{least.idx},") for line in lines[1:])
+    assert all(f["dmps_to_mpc"] >= 0.0 for f in s["farthest"])
+    assert json.loads((tmp_path / "div" / "sweep_summary.json").read_text())["episodes"][0]["eval_idx"] == least.idx
+
+
+def test_cli_divergence_needs_a_dmps_policy(tmp_path, capsys):
+    args = ["falsify", "--scenario", "light", "--controller", "scripted", "--divergence-episodes", "1"]
+    assert main([*args, "--out", str(tmp_path / "x")]) == 2
+    assert "needs a DMPS policy" in capsys.readouterr().err
