@@ -30,10 +30,29 @@ import torch
 
 from falsification.rollout import EpisodeRecord
 from sim.fcl_check import overlap, swept_collision
-from sim.geometry import pairwise_signed_distance
+from sim.geometry import pairwise_signed_distance, signed_distance, wrap_angle
 
 DISCRETE_GAP_M = 0.05
 """Poses whose simulated signed distance is under this are checked discretely with FCL, m."""
+SWEEP_SAMPLES = 64
+"""Instants after the start at which ``swept_depth_m`` samples one step's motion (``swept_collision``'s own)."""
+
+
+def swept_depth_m(a0, a1, half_a, b0, b1, half_b, samples: int = SWEEP_SAMPLES) -> float:
+    """Minimum exact signed distance between two boxes over one step's motion, each pose interpolated
+    linearly in (x, y, heading) as ``sim.fcl_check.swept_collision`` does, at ``samples`` + 1 instants."""
+    f = torch.linspace(0.0, 1.0, samples + 1, dtype=torch.float64)[:, None]
+
+    def path(p0, p1):
+        p0, p1 = torch.as_tensor(p0, dtype=torch.float64), torch.as_tensor(p1, dtype=torch.float64)
+        d = p1 - p0
+        d[2] = wrap_angle(d[2])
+        return p0 + f * d  # (S + 1, 3)
+
+    pa, pb = path(a0, a1), path(b0, b1)
+    ha = torch.as_tensor(half_a, dtype=torch.float64).expand(len(f), 2)
+    hb = torch.as_tensor(half_b, dtype=torch.float64).expand(len(f), 2)
+    return float(signed_distance(pa[:, :2], pa[:, 2], ha, pb[:, :2], pb[:, 2], hb).min())
 
 
 @dataclass(frozen=True)
@@ -50,6 +69,14 @@ class Contact:
     """``discrete`` or ``swept``."""
     time_of_contact: float
     """Fraction of the step for swept contacts, 0 for discrete ones."""
+    depth_m: float
+    """Exact signed distance (``sim.geometry``, float64) at the contact: at the pose for a discrete
+    one; for a swept one the minimum over the step's motion sampled at ``SWEEP_SAMPLES`` + 1 instants
+    (negative: that deep an overlap; positive: only FCL's translation-only sweep found the contact)."""
+    fcl_ccd: bool
+    """FCL's continuous check found it (swept contacts; False for discrete ones)."""
+    sampled: bool
+    """Dense sampling of the motion found it (swept contacts; True for discrete ones)."""
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
@@ -99,7 +126,7 @@ def confirm(rec: EpisodeRecord) -> Confirmation:
         ]
         if hits:
             discrete_any = True
-            contacts.append(Contact(int(hits[0]), ai, aj, name, "discrete", 0.0))
+            contacts.append(Contact(int(hits[0]), ai, aj, name, "discrete", 0.0, float(sd[hits[0], i, j]), False, True))
         hit_set = set(int(t) for t in hits)
         steps = pair_on[:-1] & pair_on[1:] & (sd[:-1, i, j] <= reach[:, i] + reach[:, j])
         for t in np.nonzero(steps)[0]:
@@ -108,7 +135,8 @@ def confirm(rec: EpisodeRecord) -> Confirmation:
             p_i, p_j = rec.poses[t : t + 2, i], rec.poses[t : t + 2, j]
             r = swept_collision(p_i[0], p_i[1], rec.half[i], p_j[0], p_j[1], rec.half[j])
             if r.collide:
-                contacts.append(Contact(int(t), ai, aj, name, "swept", r.time_of_contact))
+                depth = swept_depth_m(p_i[0], p_i[1], rec.half[i], p_j[0], p_j[1], rec.half[j])
+                contacts.append(Contact(int(t), ai, aj, name, "swept", r.time_of_contact, depth, r.fcl_ccd, r.sampled))
                 break
     if rec.collided:
         verdict = "confirmed" if discrete_any else "unconfirmed"

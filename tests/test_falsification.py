@@ -195,9 +195,14 @@ def test_confirm_verdicts():
     swept = confirm(_record([-6.0, 6.0], [ACTIVE, ACTIVE], collided=False))
     assert swept.verdict == "swept" and swept.contacts[0].kind == "swept"
     assert swept.contacts[0].pair == "vehicle-robot" and 0.0 < swept.contacts[0].time_of_contact < 1.0
+    # Deepest at mid-step, the centres together: the overlap is the smaller half-width sum, 0.95 + 0.3 m.
+    assert swept.contacts[0].depth_m == pytest.approx(-1.25) and swept.contacts[0].sampled
     # Overlap at the second pose, reported by the simulator.
     hit = confirm(_record([-6.0, -2.0], [ACTIVE, COLLIDED], collided=True))
     assert hit.verdict == "confirmed" and hit.contacts[0].kind == "discrete" and hit.contacts[0].step == 1
+    # Vehicle centre at x = -2: it reaches x = +0.35, the robot's left edge is at -0.35, so 0.7 m deep in
+    # x, against 1.25 m in y.
+    assert hit.contacts[0].depth_m == pytest.approx(-0.7)
     # The same overlap, not reported: the simulator missed it.
     assert confirm(_record([-6.0, -2.0], [ACTIVE, ACTIVE], collided=False)).verdict == "missed"
     # A reported collision with the boxes 1.5 m apart: FCL does not confirm it.
