@@ -158,46 +158,43 @@ def run_campaign(
         next_idx = len(stored)  # rows are numbered in evaluation order
         while simulated < config.budget:
             points = sampler.ask(config.batch_size)
-            todo, gen_rows = [], []
+            kept, todo = [], []  # stored rows of this generation; (member, point, scenario) to evaluate
             for m, u in enumerate(points):
+                if simulated >= config.budget:
+                    break
                 r = stored.get((gen, m))
-                if r is not None:
-                    if r.point != u.tolist():
-                        raise CampaignError(
-                            f"{store.path}: generation {gen} point {m} differs from the stored one;"
-                            " the sampler or the library changed since this campaign ran"
-                        )
-                    gen_rows.append(r)
+                if r is None:
+                    scen = space.scenario(u)
+                    todo.append((m, u, scen))
+                    simulated += scen is not None
+                elif r.point != u.tolist():
+                    raise CampaignError(
+                        f"{store.path}: generation {gen} point {m} differs from the stored one;"
+                        " the sampler or the library changed since this campaign ran"
+                    )
+                else:
+                    kept.append(r)
                     simulated += r.valid
-                elif simulated + len([t for t in todo if t[2] is not None]) < config.budget:
-                    todo.append((m, u, space.scenario(u)))
             valid = [t for t in todo if t[2] is not None]
-            recs = rollout([t[2] for t in valid], controller, cfg, n_v, n_r) if valid else []
-            by_member = {t[0]: rec for t, rec in zip(valid, recs, strict=True)}
+            episodes = rollout([t[2] for t in valid], controller, cfg, n_v, n_r) if valid else []
+            recs = {t[0]: rec for t, rec in zip(valid, episodes, strict=True)}
             new = []
             for m, u, scen in todo:
-                rec = by_member.get(m)
+                rec = recs.get(m)
                 new.append(_row(next_idx, gen, m, u, scen, rec, confirm(rec) if rec is not None else None))
                 next_idx += 1
-            if new:
-                store.append(new)
-                for r in new:
-                    if r.verdict in COUNTEREXAMPLE_VERDICTS:
-                        write_counterexample(r, space, config, out / "counterexamples")
-            simulated += len(valid)
-            gen_rows = sorted(gen_rows + new, key=lambda r: r.member)
+            store.append(new)
+            for r in new:
+                if r.verdict in COUNTEREXAMPLE_VERDICTS:
+                    write_counterexample(r, space, config, out / "counterexamples")
+            gen_rows = sorted(kept + new, key=lambda r: r.member)
             rows.extend(gen_rows)
-            if len(gen_rows) == len(points):
-                values = np.full(len(points), math.inf)
-                for r in gen_rows:
-                    if r.weighted is not None:
-                        values[r.member] = r.weighted
+            if len(gen_rows) == len(points):  # a whole generation: the sampler learns from it
+                values = np.array([math.inf if r.weighted is None else r.weighted for r in gen_rows])
                 sampler.tell(points, values)
             gen += 1
             if progress:
                 progress(simulated, rows)
-            if not gen_rows:
-                break  # pragma: no cover - a generation always yields at least one row
     summary = summarize(rows, config, sampler.estimates_nominal)
     summary["versions"] = versions
     summary["resumed_rows"] = resumed

@@ -247,6 +247,10 @@ def test_a_resumed_campaign_equals_an_uninterrupted_one(tmp_path, monkeypatch):
     assert again["resumed_rows"] == 6
     assert sorted(_rows(tmp_path / "a")) == sorted(_rows(tmp_path / "b"))
     assert json.loads((tmp_path / "a" / "summary.json").read_text())["simulated"] == 10
+    # A smaller budget reads back only that many episodes and simulates none.
+    simulated.clear()
+    part = run_campaign(_config(budget=5), BASE, scripted, CFG, tmp_path / "a")
+    assert simulated == [] and part["simulated"] == 5 and part["evaluations"] == 5
 
 
 def test_a_campaign_refuses_other_settings_and_a_changed_store(tmp_path):
