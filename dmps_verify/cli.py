@@ -506,6 +506,29 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def falsify_table(summary: dict, sampler: str) -> Table:
+    table = Table(title=f"falsification: {sampler}, {summary['simulated']} episodes")
+    table.add_column("measure")
+    table.add_column("value")
+    hits = f"{summary['confirmed_collisions']}  (vehicle-robot {summary['confirmed_vehicle_robot']})"
+    table.add_row("confirmed collisions (FCL)", hits)
+    table.add_row("first confirmed at episode", str(summary["first_confirmed_at"]))
+    table.add_row("verdicts", ", ".join(f"{k} {v}" for k, v in sorted(summary["verdicts"].items())))
+    if summary["best"]:
+        best = summary["best"]
+        table.add_row("best weighted robustness", f"{best['weighted']:+.4f} (eval {best['eval_idx']})")
+    for key in ("failure_probability", "vehicle_robot_failure_probability"):
+        if key in summary:
+            m = summary[key]
+            lo, hi = m["ci95"]
+            table.add_row(
+                key.replace("_", " "), f"{m['value']:.4f}  ({m['count']}/{m['of']}, 95% CP {lo:.4f}-{hi:.4f})"
+            )
+    table.add_row("invalid points (not simulated)", str(summary["invalid"]))
+    table.add_row("rows resumed from the database", str(summary["resumed_rows"]))
+    return table
+
+
 def cmd_falsify(args) -> int:
     from rich.progress import (
         BarColumn,
@@ -516,7 +539,7 @@ def cmd_falsify(args) -> int:
         TimeRemainingColumn,
     )
 
-    from dmps_verify.falsify import base_scenario, campaign_plot, choose_controller
+    from dmps_verify.falsify import base_scenario, campaign_plot, choose_controller, export_rows
     from falsification.campaign import CampaignConfig, run_campaign
     from falsification.store import CampaignError
 
@@ -562,41 +585,16 @@ def cmd_falsify(args) -> int:
     from falsification.store import CampaignStore
 
     with CampaignStore(out / "campaign.sqlite") as store:
-        plot = campaign_plot(
-            store.rows(),
-            out / "campaign.png",
-            f"{args.sampler} on {args.scenario} (base seed {args.base_seed}), {choice.identity[:24]}",
-        )
-    table = Table(title=f"falsification: {args.sampler}, {summary['simulated']} episodes")
-    table.add_column("measure")
-    table.add_column("value")
-    table.add_row(
-        "confirmed collisions (FCL)",
-        f"{summary['confirmed_collisions']}  (vehicle-robot {summary['confirmed_vehicle_robot']})",
-    )
-    table.add_row("first confirmed at episode", str(summary["first_confirmed_at"]))
-    table.add_row("verdicts", ", ".join(f"{k} {v}" for k, v in sorted(summary["verdicts"].items())))
-    if summary["best"]:
-        table.add_row(
-            "best weighted robustness", f"{summary['best']['weighted']:+.4f} (eval {summary['best']['eval_idx']})"
-        )
-    for key in ("failure_probability", "vehicle_robot_failure_probability"):
-        if key in summary:
-            m = summary[key]
-            table.add_row(
-                key.replace("_", " "),
-                f"{m['value']:.4f}  ({m['count']}/{m['of']}, 95% CP {m['ci95'][0]:.4f}-{m['ci95'][1]:.4f})",
-            )
-    table.add_row("invalid points (not simulated)", str(summary["invalid"]))
-    table.add_row("rows resumed from the database", str(summary["resumed_rows"]))
-    console.print(table)
-    console.print(f"wrote {out / 'summary.json'}, {plot}, {out / 'campaign.sqlite'}, {out / 'counterexamples'}/")
+        rows = store.rows()
+    export_rows(rows, out / "evals.json")
+    title = f"{args.sampler} on {args.scenario} (base seed {args.base_seed}), {choice.identity[:24]}"
+    plot = campaign_plot(rows, out / "campaign.png", title)
+    console.print(falsify_table(summary, args.sampler))
+    console.print(f"wrote {out / 'summary.json'}, {out / 'evals.json'}, {plot}, {out / 'campaign.sqlite'}")
     if args.divergence_episodes:
         from dmps_verify.falsify import divergence_stage
         from falsification.space import SpawnSpace
 
-        with CampaignStore(out / "campaign.sqlite") as store:
-            rows = store.rows()
         with Progress(*columns, console=err_console, transient=True) as bar:
             task = bar.add_task("divergence: critical states", total=args.divergence_states)
             div = divergence_stage(

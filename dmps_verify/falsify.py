@@ -162,3 +162,15 @@ def divergence_stage(
     )
     (out / "sweep_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
+
+
+def export_rows(rows: list[EvalRow], path: str | Path) -> Path:
+    """Every evaluation's scores and verdict (not its point) as one JSON file, for notebooks and plots."""
+    keys = ("idx", "generation", "member", "weighted", "robustness_m", "vr_robustness_m", "collided", "vr_collided")
+    doc = {
+        "fields": [*keys, "verdict"],
+        "rows": [[getattr(r, k) for k in keys] + [r.verdict] for r in rows],
+    }
+    path = Path(path)
+    path.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
+    return path

@@ -283,6 +283,10 @@ def test_cli_falsify_then_replay_to_the_identical_trace(tmp_path, capsys):
     files = sorted((out / "counterexamples").glob("ce_*.json"))
     assert len(files) == summary["verdicts"].get("confirmed", 0) + summary["verdicts"].get("swept", 0) >= 1
     assert (out / "campaign.png").stat().st_size > 0
+    exported = json.loads((out / "evals.json").read_text())
+    assert len(exported["rows"]) == summary["evaluations"]
+    verdict = exported["fields"].index("verdict")
+    assert sum(r[verdict] == "confirmed" for r in exported["rows"]) == summary["confirmed_collisions"]
     capsys.readouterr()
     assert main(["replay", str(files[0]), "--controller", "scripted"]) == 0
     replayed = json.loads(capsys.readouterr().out)
