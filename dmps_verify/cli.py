@@ -529,7 +529,7 @@ def falsify_table(summary: dict, sampler: str) -> Table:
     return table
 
 
-def cmd_falsify(args) -> int:
+def _progress_bar():
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -539,9 +539,50 @@ def cmd_falsify(args) -> int:
         TimeRemainingColumn,
     )
 
-    from dmps_verify.falsify import base_scenario, campaign_plot, choose_controller, export_rows
-    from falsification.campaign import CampaignConfig, run_campaign
-    from falsification.store import CampaignError
+    columns = (
+        TextColumn("[progress.description]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    )
+    return Progress(*columns, console=err_console, transient=True)
+
+
+def _one_campaign(config, base, choice, out: Path, label: str):
+    """Runs (or resumes) one campaign under a progress bar; writes evals.json and campaign.png."""
+    from dmps_verify.falsify import campaign_plot, export_rows
+    from falsification.campaign import run_campaign
+    from falsification.store import CampaignError, CampaignStore
+
+    with _progress_bar() as bar:
+        task = bar.add_task(label, total=config.budget)
+
+        def progress(done, rows):
+            best = min((r.weighted for r in rows if r.valid), default=float("inf"))
+            hits = sum(r.verdict == "confirmed" for r in rows)
+            bar.update(task, completed=done, description=f"{label}: best {best:+.3f}  collisions {hits}")
+
+        try:
+            summary = run_campaign(config, base, choice.controller, choice.cfg, out, progress)
+        except CampaignError as exc:
+            raise UsageError(str(exc)) from None
+    with CampaignStore(out / "campaign.sqlite") as store:
+        rows = store.rows()
+    export_rows(rows, out / "evals.json")
+    title = f"{config.sampler} on {config.scenario} (base seed {config.base_seed}), {choice.identity[:24]}"
+    campaign_plot(rows, out / "campaign.png", title)
+    bad = summary["verdicts"].get("unconfirmed", 0) + summary["verdicts"].get("missed", 0)
+    if bad:
+        err_console.print(f"warning: {out}: {bad} episodes where the simulator and FCL disagree (unconfirmed/missed)")
+    return summary, rows
+
+
+def cmd_falsify(args) -> int:
+    import dataclasses
+
+    from dmps_verify.falsify import base_scenario, choose_controller
+    from falsification.campaign import CampaignConfig, repeat_summary
 
     base = base_scenario(args.scenario, args.base_seed)
     try:
@@ -560,42 +601,37 @@ def cmd_falsify(args) -> int:
     if args.divergence_episodes:
         from controllers.variants import variant_spec
 
+        if args.repeats > 1:
+            raise UsageError("--divergence-episodes runs on one campaign; leave --repeats at 1")
         if not (hasattr(choice.controller, "variant") and variant_spec(choice.controller.variant).uses_dmps_model):
             raise UsageError("--divergence-episodes needs a DMPS policy as the controller")
     out = Path(args.out)
-    columns = (
-        TextColumn("[progress.description]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-    )
-    with Progress(*columns, console=err_console, transient=True) as bar:
-        task = bar.add_task("episodes", total=args.budget)
-
-        def progress(done, rows):
-            best = min((r.weighted for r in rows if r.valid), default=float("inf"))
-            hits = sum(r.verdict == "confirmed" for r in rows)
-            bar.update(task, completed=done, description=f"best {best:+.3f}  collisions {hits}")
-
-        try:
-            summary = run_campaign(config, base, choice.controller, choice.cfg, out, progress)
-        except CampaignError as exc:
-            raise UsageError(str(exc)) from None
-    from falsification.store import CampaignStore
-
-    with CampaignStore(out / "campaign.sqlite") as store:
-        rows = store.rows()
-    export_rows(rows, out / "evals.json")
-    title = f"{args.sampler} on {args.scenario} (base seed {args.base_seed}), {choice.identity[:24]}"
-    plot = campaign_plot(rows, out / "campaign.png", title)
+    if args.repeats > 1:
+        summaries = []
+        for k in range(args.repeats):
+            cfg_k = dataclasses.replace(config, seed=args.seed + k)
+            summaries.append(_one_campaign(cfg_k, base, choice, out / f"seed{cfg_k.seed}", f"seed {cfg_k.seed}")[0])
+        rep = repeat_summary(summaries)
+        (out / "repeats.json").write_text(json.dumps(rep, indent=2) + "\n")
+        table = Table(title=f"falsification: {args.sampler}, {args.repeats} seeded runs of {args.budget} episodes")
+        table.add_column("measure")
+        table.add_column("value")
+        for key in ("falsified_runs", "first_confirmed_mean", "first_confirmed_median", "first_vehicle_robot_median"):
+            table.add_row(key.replace("_", " "), str(rep[key]))
+        table.add_row("best weighted robustness, per run", ", ".join(f"{b:+.3f}" for b in rep["best_weighted"]))
+        console.print(table)
+        console.print(f"wrote {out / 'repeats.json'} and one campaign folder per seed")
+        return 0
+    summary, rows = _one_campaign(config, base, choice, out, "episodes")
     console.print(falsify_table(summary, args.sampler))
-    console.print(f"wrote {out / 'summary.json'}, {out / 'evals.json'}, {plot}, {out / 'campaign.sqlite'}")
+    console.print(
+        f"wrote {out / 'summary.json'}, {out / 'evals.json'}, {out / 'campaign.png'}, {out / 'campaign.sqlite'}"
+    )
     if args.divergence_episodes:
         from dmps_verify.falsify import divergence_stage
         from falsification.space import SpawnSpace
 
-        with Progress(*columns, console=err_console, transient=True) as bar:
+        with _progress_bar() as bar:
             task = bar.add_task("divergence: critical states", total=args.divergence_states)
             div = divergence_stage(
                 rows,
@@ -611,9 +647,6 @@ def cmd_falsify(args) -> int:
             f"median ||a_d - a*|| {div['median_dmps_to_mpc']}, classes {div['classification']}"
         )
         console.print(f"wrote {out / 'divergence'}/sweep.csv, sweep_summary.png, sweep_summary.json")
-    bad = summary["verdicts"].get("unconfirmed", 0) + summary["verdicts"].get("missed", 0)
-    if bad:
-        err_console.print(f"warning: {bad} episodes where the simulator and FCL disagree (verdicts unconfirmed/missed)")
     return 0
 
 
@@ -728,6 +761,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="then compare DMPS with the MPC-optimal action on the critical states of the K least robust episodes",
     )
     s.add_argument("--divergence-states", type=int, default=60, help="states the divergence stage compares in all")
+    s.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="R seeded campaigns (seeds SEED..SEED+R-1, one folder each) and their ARCH-style summary, repeats.json",
+    )
     s.set_defaults(func=cmd_falsify)
 
     s = sub.add_parser("replay", help="re-simulate a counterexample file to its identical trace")
@@ -783,6 +822,7 @@ def _check_args(args) -> None:
         "batched_calls",
         "budget",
         "divergence_states",
+        "repeats",
     ):
         v = getattr(args, name, None)
         if v is not None and v < 1:

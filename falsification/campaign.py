@@ -239,3 +239,24 @@ def summarize(rows: list[EvalRow], config: CampaignConfig, estimates_nominal: bo
             lo, hi = clopper_pearson(k, n)
             out[key] = {"value": k / n if n else math.nan, "count": k, "of": n, "ci95": [lo, hi]}
     return out
+
+
+def repeat_summary(summaries: list[dict]) -> dict:
+    """ARCH-COMP style figures over seeded runs of one sampler under one budget: the share of runs
+    that found a confirmed collision, and the simulated episodes to the first one (mean and median
+    over the runs that found one; None when none did)."""
+    firsts = [s["first_confirmed_at"] for s in summaries if s["first_confirmed_at"] is not None]
+    firsts_vr = [s["first_vehicle_robot_at"] for s in summaries if s["first_vehicle_robot_at"] is not None]
+    return {
+        "runs": len(summaries),
+        "seeds": [s["config"]["seed"] for s in summaries],
+        "budget": summaries[0]["config"]["budget"] if summaries else None,
+        "falsified_runs": f"{len(firsts)}/{len(summaries)}",
+        "vehicle_robot_falsified_runs": f"{len(firsts_vr)}/{len(summaries)}",
+        "first_confirmed": [s["first_confirmed_at"] for s in summaries],
+        "first_confirmed_mean": float(np.mean(firsts)) if firsts else None,
+        "first_confirmed_median": float(np.median(firsts)) if firsts else None,
+        "first_vehicle_robot": [s["first_vehicle_robot_at"] for s in summaries],
+        "first_vehicle_robot_median": float(np.median(firsts_vr)) if firsts_vr else None,
+        "best_weighted": [s["best"]["weighted"] if s["best"] else math.inf for s in summaries],
+    }

@@ -19,7 +19,7 @@ from dmps_verify.falsify import divergence_stage
 from dmps_verify.policies import default_policy
 from dmps_verify.simulate import on_map_of as simulate_on_map_of
 from dmps_verify.simulate import run_episodes
-from falsification.campaign import CampaignConfig, clopper_pearson, run_campaign
+from falsification.campaign import CampaignConfig, clopper_pearson, repeat_summary, run_campaign
 from falsification.confirm import confirm
 from falsification.rollout import EpisodeRecord, on_map_of, rollout
 from falsification.samplers import SAMPLERS, make_sampler
@@ -340,3 +340,35 @@ def test_cli_divergence_needs_a_dmps_policy(tmp_path, capsys):
     args = ["falsify", "--scenario", "light", "--controller", "scripted", "--divergence-episodes", "1"]
     assert main([*args, "--out", str(tmp_path / "x")]) == 2
     assert "needs a DMPS policy" in capsys.readouterr().err
+
+
+def test_repeat_summary_arch_figures():
+    def run(seed, first, first_vr, best):
+        return {
+            "config": {"seed": seed, "budget": 100},
+            "first_confirmed_at": first,
+            "first_vehicle_robot_at": first_vr,
+            "best": {"weighted": best},
+        }
+
+    rep = repeat_summary([run(0, 3, None, -0.2), run(1, None, None, 0.1), run(2, 9, 12, -0.4), run(3, 4, 4, -0.1)])
+    # falsified by seeds 0, 2, 3: first hits 3, 9, 4 -> mean 16/3, median 4; vehicle-robot 12 and 4 -> median 8
+    assert rep["falsified_runs"] == "3/4" and rep["vehicle_robot_falsified_runs"] == "2/4"
+    assert rep["first_confirmed_mean"] == pytest.approx(16 / 3) and rep["first_confirmed_median"] == 4.0
+    assert rep["first_vehicle_robot_median"] == 8.0 and rep["best_weighted"] == [-0.2, 0.1, -0.4, -0.1]
+
+
+def test_cli_repeats_runs_one_campaign_per_seed(tmp_path):
+    out = tmp_path / "rep"
+    args = ["falsify", "--budget", "4", "--batch-size", "4", "--scenario", "light", "--base-seed", "3"]
+    assert (
+        main(
+            [*args, "--controller", "scripted", "--sampler", "sobol", "--repeats", "2", "--seed", "5"]
+            + ["--out", str(out)]
+        )
+        == 0
+    )
+    rep = json.loads((out / "repeats.json").read_text())
+    assert rep["seeds"] == [5, 6]
+    for seed, first in zip(rep["seeds"], rep["first_confirmed"], strict=True):
+        assert json.loads((out / f"seed{seed}" / "summary.json").read_text())["first_confirmed_at"] == first
