@@ -5,12 +5,13 @@ For one recorded episode, every pair of slots is checked
   and the simulator's signed distance is under ``DISCRETE_GAP_M`` (a margin far above the float32
   error of the simulator's geometry, so FCL sees every pose the simulator could call a contact);
 - continuously (swept) over every step where neither end pose overlaps but the boxes could meet
-  in between: a box moving from pose p0 to p1 along the linear (x, y, heading) interpolation moves
-  no point by more than |c1 - c0| + r |theta1 - theta0| (r its half-diagonal), so two boxes whose
-  gap at the step's start exceeds the sum of those bounds cannot touch inside it. Only the steps
-  that pass this bound go to ``swept_collision`` (FCL's continuous check plus dense sampling).
-  ``sim.fcl_check.check_trajectory``'s disc bound passes two vehicles side by side in adjacent
-  lanes at every step, which is too slow for thousands of episodes; this bound does not.
+  in between. Along the linear (x, y, heading) interpolation of a step the centres' offset changes
+  by f (dc_i - dc_j) and the rotations move no point by more than r |dtheta| (r the half-diagonal),
+  so the gap shrinks by at most |dc_i - dc_j| + r_i |dtheta_i| + r_j |dtheta_j| within the step;
+  only the steps whose starting gap is within that bound go to ``swept_collision`` (FCL's
+  continuous check plus dense sampling). ``sim.fcl_check.check_trajectory``'s disc bound uses the
+  absolute motions, which passes two vehicles side by side in adjacent lanes at every step, too
+  slow for thousands of episodes; the relative motion does not.
 
 Verdicts per episode:
 - ``confirmed``: the simulator reported a collision and FCL finds a discrete contact;
@@ -30,7 +31,7 @@ import torch
 
 from falsification.rollout import EpisodeRecord
 from sim.fcl_check import overlap, swept_collision
-from sim.geometry import pairwise_signed_distance, signed_distance, wrap_angle
+from sim.geometry import signed_distance, wrap_angle
 
 DISCRETE_GAP_M = 0.05
 """Poses whose simulated signed distance is under this are checked discretely with FCL, m."""
@@ -100,35 +101,47 @@ def _pair_name(iv_i: bool, iv_j: bool) -> str:
 
 def confirm(rec: EpisodeRecord) -> Confirmation:
     """FCL's discrete and swept checks of one episode (module doc)."""
-    poses = torch.from_numpy(rec.poses.astype(np.float64))
+    p64 = rec.poses.astype(np.float64)
     on = rec.on_map
-    half = torch.from_numpy(rec.half.astype(np.float64))
-    sd = pairwise_signed_distance(poses[..., :2], poses[..., 2], half.expand(*poses.shape[:-1], 2)).numpy()  # (T, N, N)
-    both = on[:, :, None] & on[:, None, :]
     radius = np.hypot(rec.half[:, 0], rec.half[:, 1]).astype(np.float64)
-    dpos = np.hypot(*np.moveaxis(np.diff(rec.poses[..., :2].astype(np.float64), axis=0), -1, 0))  # (T-1, N)
-    dhead = np.abs(np.remainder(np.diff(rec.poses[..., 2].astype(np.float64), axis=0) + math.pi, 2 * math.pi) - math.pi)
-    reach = dpos + radius * dhead  # (T-1, N): the most any point of the box moves in the step
-    n = rec.poses.shape[1]
-    iu, ju = np.triu_indices(n, 1)
+    dpos = np.diff(p64[..., :2], axis=0)  # (T-1, N, 2)
+    dhead = np.abs(np.remainder(np.diff(p64[..., 2], axis=0) + math.pi, 2 * math.pi) - math.pi)
+    turn = radius * dhead  # (T-1, N): the most a point of the box moves by the rotation in the step
+    closing = np.linalg.norm(dpos[:, :, None] - dpos[:, None, :], axis=-1) + turn[:, :, None] + turn[:, None, :]
+    # Broad phase: the circumscribed discs bound the signed distance from below, so a pair whose discs
+    # never come within reach of either check is skipped; the exact distance is computed for the rest.
+    both = on[:, :, None] & on[:, None, :]  # (T, N, N)
+    gap_lb = np.linalg.norm(p64[:, :, None, :2] - p64[:, None, :, :2], axis=-1) - radius[:, None] - radius[None, :]
+    near = both & (gap_lb < DISCRETE_GAP_M)
+    near[:-1] |= both[:-1] & both[1:] & (gap_lb[:-1] <= closing)
+    iu, ju = np.nonzero(np.triu(near.any(0), 1))
+    pt, half = torch.from_numpy(p64), torch.from_numpy(rec.half.astype(np.float64))
+    ii, jj = torch.from_numpy(iu), torch.from_numpy(ju)
+    sd_pairs = signed_distance(
+        pt[:, ii, :2],
+        pt[:, ii, 2],
+        half[ii].expand(len(pt), -1, 2),
+        pt[:, jj, :2],
+        pt[:, jj, 2],
+        half[jj].expand(len(pt), -1, 2),
+    ).numpy()  # (T, P)
     contacts: list[Contact] = []
     discrete_any = False
-    for i, j in zip(iu, ju, strict=True):
+    for k, (i, j) in enumerate(zip(iu, ju, strict=True)):
         pair_on = both[:, i, j]
-        if not pair_on.any():
-            continue
+        sd = sd_pairs[:, k]
         name = _pair_name(bool(rec.is_vehicle[i]), bool(rec.is_vehicle[j]))
         ai, aj = int(rec.slot_agent[i]), int(rec.slot_agent[j])
         hits = [
             t
-            for t in np.nonzero(pair_on & (sd[:, i, j] < DISCRETE_GAP_M))[0]
+            for t in np.nonzero(pair_on & (sd < DISCRETE_GAP_M))[0]
             if overlap(rec.poses[t, i], rec.half[i], rec.poses[t, j], rec.half[j])
         ]
         if hits:
             discrete_any = True
-            contacts.append(Contact(int(hits[0]), ai, aj, name, "discrete", 0.0, float(sd[hits[0], i, j]), False, True))
+            contacts.append(Contact(int(hits[0]), ai, aj, name, "discrete", 0.0, float(sd[hits[0]]), False, True))
         hit_set = set(int(t) for t in hits)
-        steps = pair_on[:-1] & pair_on[1:] & (sd[:-1, i, j] <= reach[:, i] + reach[:, j])
+        steps = pair_on[:-1] & pair_on[1:] & (sd[:-1] <= closing[:, i, j])
         for t in np.nonzero(steps)[0]:
             if int(t) in hit_set or int(t) + 1 in hit_set:
                 continue
