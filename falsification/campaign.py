@@ -106,9 +106,8 @@ def _row(idx, gen, member, point, scen, rec, conf) -> EvalRow:
     )
 
 
-def write_counterexample(row: EvalRow, space: SpawnSpace, config: CampaignConfig, out_dir: Path) -> Path:
+def write_counterexample(row: EvalRow, scen: Scenario, config: CampaignConfig, out_dir: Path) -> Path:
     """The row's episode as a standalone scenario file; ``notes`` hold what ``replay`` checks."""
-    scen = space.scenario(np.asarray(row.point))
     notes = {
         "falsification": {
             "campaign": asdict(config),
@@ -184,9 +183,9 @@ def run_campaign(
                 new.append(_row(next_idx, gen, m, u, scen, rec, confirm(rec) if rec is not None else None))
                 next_idx += 1
             store.append(new)
-            for r in new:
+            for r, (_, _, scen) in zip(new, todo, strict=True):
                 if r.verdict in COUNTEREXAMPLE_VERDICTS:
-                    write_counterexample(r, space, config, out / "counterexamples")
+                    write_counterexample(r, scen, config, out / "counterexamples")
             gen_rows = sorted(kept + new, key=lambda r: r.member)
             rows.extend(gen_rows)
             if len(gen_rows) == len(points):  # a whole generation: the sampler learns from it
