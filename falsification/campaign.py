@@ -153,7 +153,7 @@ def run_campaign(
         stored: dict[tuple[int, int], EvalRow] = {(r.generation, r.member): r for r in store.rows()}
         rows: list[EvalRow] = []
         sampler = make_sampler(config.sampler, space.dim, config.seed)
-        simulated, gen, resumed = 0, 0, len(stored)
+        simulated, gen, resumed = 0, 0, 0  # resumed: stored rows this run reads back instead of simulating
         next_idx = len(stored)  # rows are numbered in evaluation order
         while simulated < config.budget:
             points = sampler.ask(config.batch_size)
@@ -186,6 +186,7 @@ def run_campaign(
             for r, (_, _, scen) in zip(new, todo, strict=True):
                 if r.verdict in COUNTEREXAMPLE_VERDICTS:
                     write_counterexample(r, scen, config, out / "counterexamples")
+            resumed += len(kept)
             gen_rows = sorted(kept + new, key=lambda r: r.member)
             rows.extend(gen_rows)
             if len(gen_rows) == len(points):  # a whole generation: the sampler learns from it

@@ -250,7 +250,7 @@ def test_a_resumed_campaign_equals_an_uninterrupted_one(tmp_path, monkeypatch):
     # A smaller budget reads back only that many episodes and simulates none.
     simulated.clear()
     part = run_campaign(_config(budget=5), BASE, scripted, CFG, tmp_path / "a")
-    assert simulated == [] and part["simulated"] == 5 and part["evaluations"] == 5
+    assert simulated == [] and part["simulated"] == 5 and part["evaluations"] == 5 and part["resumed_rows"] == 5
 
 
 def test_a_campaign_refuses_other_settings_and_a_changed_store(tmp_path):
