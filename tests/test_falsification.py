@@ -372,3 +372,43 @@ def test_cli_repeats_runs_one_campaign_per_seed(tmp_path):
     assert rep["seeds"] == [5, 6]
     for seed, first in zip(rep["seeds"], rep["first_confirmed"], strict=True):
         assert json.loads((out / f"seed{seed}" / "summary.json").read_text())["first_confirmed_at"] == first
+
+
+def test_paired_script_counts_discordant_episodes(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    args = ["falsify", "--budget", "4", "--batch-size", "4", "--scenario", "light", "--base-seed", "3"]
+    for ctl in ("scripted", "zero"):
+        assert main([*args, "--sampler", "uniform", "--controller", ctl, "--out", str(tmp_path / ctl)]) == 0
+    out = tmp_path / "paired.json"
+    done = subprocess.run(
+        [sys.executable, str(root / "scripts/falsify_paired.py"), str(tmp_path / "scripted"), str(tmp_path / "zero")]
+        + ["--json", str(out)],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    res = json.loads(out.read_text())
+
+    def hits(name):
+        doc = json.loads((tmp_path / name / "evals.json").read_text())
+        col = {f: k for k, f in enumerate(doc["fields"])}
+        return [r[col["verdict"]] == "confirmed" for r in doc["rows"]]
+
+    a, b = hits("scripted"), hits("zero")
+    zero = res["rows"][1]["collision"]
+    assert res["episodes"] == 4 and zero["count"] == sum(b)
+    assert zero["first_only"] == sum(x and not y for x, y in zip(a, b, strict=True))
+    assert zero["this_only"] == sum(y and not x for x, y in zip(a, b, strict=True))
+    assert res["rows"][0]["collision"]["first_only"] == 0 == res["rows"][0]["collision"]["this_only"]
+    # An adaptive sampler's episodes depend on the controller: refused.
+    assert main([*args, "--sampler", "cmaes", "--controller", "zero", "--out", str(tmp_path / "cma")]) == 0
+    bad = subprocess.run(
+        [sys.executable, str(root / "scripts/falsify_paired.py"), str(tmp_path / "scripted"), str(tmp_path / "cma")],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode != 0 and "not paired" in bad.stderr
