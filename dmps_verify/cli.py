@@ -553,12 +553,15 @@ def _one_campaign(config, base, choice, out: Path, label: str):
     """Runs (or resumes) one campaign under a progress bar; writes evals.json and campaign.png."""
     from dmps_verify.falsify import campaign_plot, export_rows
     from falsification.campaign import run_campaign
-    from falsification.store import CampaignError, CampaignStore
+    from falsification.store import CampaignError
+
+    seen: list = []  # this run's rows (within its budget), as the campaign last reported them
 
     with _progress_bar() as bar:
         task = bar.add_task(label, total=config.budget)
 
         def progress(done, rows):
+            seen[:] = rows
             best = min((r.weighted for r in rows if r.valid), default=float("inf"))
             hits = sum(r.verdict == "confirmed" for r in rows)
             bar.update(task, completed=done, description=f"{label}: best {best:+.3f}  collisions {hits}")
@@ -567,8 +570,7 @@ def _one_campaign(config, base, choice, out: Path, label: str):
             summary = run_campaign(config, base, choice.controller, choice.cfg, out, progress)
         except CampaignError as exc:
             raise UsageError(str(exc)) from None
-    with CampaignStore(out / "campaign.sqlite") as store:
-        rows = store.rows()
+    rows = list(seen)
     export_rows(rows, out / "evals.json")
     title = f"{config.sampler} on {config.scenario} (base seed {config.base_seed}), {choice.identity[:24]}"
     campaign_plot(rows, out / "campaign.png", title)

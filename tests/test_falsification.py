@@ -296,6 +296,15 @@ def test_cli_falsify_then_replay_to_the_identical_trace(tmp_path, capsys):
     plain = tmp_path / "plain.json"
     BASE.save(plain)
     assert main(["replay", str(plain), "--controller", "scripted"]) == 2
+    # A smaller budget on the same folder reads back its episodes only, and exports just those.
+    assert (
+        main(
+            [*args[:1], "--budget", "3", *args[3:], "--controller", "scripted", "--sampler", "uniform"]
+            + ["--out", str(out)]
+        )
+        == 0
+    )
+    assert len(json.loads((out / "evals.json").read_text())["rows"]) == 3
     assert main([*args, "--controller", "scripted", "--sampler", "halton", "--out", str(out)]) == 2
     assert "holds a campaign with sampler" in capsys.readouterr().err
 
