@@ -597,6 +597,7 @@ def cmd_falsify(args) -> int:
             scenario=args.scenario,
             base_seed=args.base_seed,
             controller=choice.identity,
+            search_speeds=args.search_speeds,
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -631,13 +632,12 @@ def cmd_falsify(args) -> int:
     )
     if args.divergence_episodes:
         from dmps_verify.falsify import divergence_stage
-        from falsification.space import SpawnSpace
 
         with _progress_bar() as bar:
             task = bar.add_task("divergence: critical states", total=args.divergence_states)
             div = divergence_stage(
                 rows,
-                SpawnSpace(base, vehicle=choice.cfg.vehicle, robot=choice.cfg.robot),
+                config.space(base, choice.cfg),
                 choice.controller,
                 args.divergence_episodes,
                 args.divergence_states,
@@ -753,6 +753,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--batch-size", type=int, default=64, help="points per generation, simulated at once")
     s.add_argument("--scenario", default="dense", help="base scenario: a density (from --base-seed) or a file")
     s.add_argument("--base-seed", type=int, default=0)
+    s.add_argument(
+        "--search-speeds", action="store_true", help="search the agents' initial speeds too (50-100%% of top speed)"
+    )
     s.add_argument("--controller", default="policy", help="policy (default: shipped DMPS-MAPPO), a variant, scripted")
     s.add_argument("--checkpoint", default="", help="with --controller policy: a training output folder")
     s.add_argument("--out", default="runs/falsify", help="campaign folder; an existing one is resumed")

@@ -56,6 +56,8 @@ class CampaignConfig:
     base_seed: int = 0
     controller: str = ""
     """What drives the agents, as the caller names it (e.g. a checkpoint's sha256)."""
+    search_speeds: bool = False
+    """Search the initial speeds too (``SpawnSpace.search_speeds``)."""
 
     def __post_init__(self):
         if self.budget < 1:
@@ -65,9 +67,15 @@ class CampaignConfig:
         if self.sampler not in SAMPLERS:
             raise ValueError(f"CampaignConfig.sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
 
+    def space(self, base: Scenario, cfg: SimConfig) -> SpawnSpace:
+        """The search space this campaign samples."""
+        return SpawnSpace(base, search_speeds=self.search_speeds, vehicle=cfg.vehicle, robot=cfg.robot)
+
     def identity(self, base: Scenario) -> dict:
         d = asdict(self)
         d.pop("budget")
+        if not self.search_speeds:  # added later: left out at its default, so that older campaigns resume
+            d.pop("search_speeds")
         d["base_scenario"] = base.to_json()
         return d
 
@@ -144,7 +152,7 @@ def run_campaign(
         progress: called after each generation with the simulated count and all rows so far.
     """
     out = Path(out_dir)
-    space = SpawnSpace(base, vehicle=cfg.vehicle, robot=cfg.robot)
+    space = config.space(base, cfg)
     n_v, n_r = len(base.vehicles), len(base.robots)
     versions = {"python_fcl": fcl_version(), "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
     t0 = time.perf_counter()

@@ -1,8 +1,9 @@
 """The search space of a falsification campaign: the spawn times of a base scenario's agents.
 
-A point is a vector ``u`` in the unit cube [0, 1]^D, one coordinate per agent (D = agents of the
-base scenario, in its order); coordinate k maps to the spawn time ``u_k * t_max``. Routes,
-directions and initial speeds stay those of the base scenario (DESIGN.md section 9).
+A point is a vector ``u`` in the unit cube [0, 1]^D, one coordinate per agent (n agents of the
+base scenario, in its order); coordinate k maps to the spawn time ``u_k * t_max``. Routes and
+directions stay those of the base scenario; its initial speeds too, unless ``search_speeds`` adds
+one more coordinate per agent for them (D = 2n; DESIGN.md section 9's optional dimensions).
 
 Spawn times drawn independently often put two agents of the same entry too close: the scenario
 format rejects an agent that would spawn inside an earlier one still at its entry (93% of uniform
@@ -35,11 +36,14 @@ HEADWAY_MARGIN_M = 0.1
 
 @dataclass(frozen=True)
 class SpawnSpace:
-    """Spawn times of ``base``'s agents, bounded to [0, ``t_max_s``]."""
+    """Spawn times of ``base``'s agents, bounded to [0, ``t_max_s``], and optionally their initial speeds."""
 
     base: Scenario
     t_max_s: float = SPAWN_T_MAX_S
     """Latest spawn time, s (the scenario format's bound)."""
+    search_speeds: bool = False
+    """Also search each agent's initial speed: coordinate D + k maps to (0.5 + 0.5 u) of its class's top
+    speed, rounded to 1 mm/s (the generator's range); otherwise the base scenario's speeds stay."""
     vehicle: VehicleParams = dataclasses.field(default_factory=VehicleParams)
     robot: RobotParams = dataclasses.field(default_factory=RobotParams)
     world: IntersectionMap = dataclasses.field(default_factory=arterial_map)
@@ -50,39 +54,60 @@ class SpawnSpace:
 
     @property
     def dim(self) -> int:
-        return len(self.base.agents)
+        return len(self.base.agents) * (2 if self.search_speeds else 1)
 
-    def spawn_times(self, u: np.ndarray) -> np.ndarray | None:
-        """(D,) repaired spawn times, s, rounded to 1 ms; None when the repair runs past ``t_max_s``."""
+    def _check(self, u) -> np.ndarray:
         u = np.asarray(u, dtype=np.float64)
         if u.shape != (self.dim,):
             raise ValueError(f"a point of this space has shape ({self.dim},), got {u.shape}")
         if not np.all(np.isfinite(u)):
             raise ValueError("a point must be finite")
-        t = np.round(np.clip(u, 0.0, 1.0) * self.t_max_s, 3)
+        return np.clip(u, 0.0, 1.0)
+
+    def speeds_mps(self, u: np.ndarray) -> np.ndarray:
+        """(n,) initial speeds the point gives the agents, m/s."""
+        u = self._check(u)
+        agents = self.base.agents
+        if not self.search_speeds:
+            return np.array([a.speed_mps for a in agents], dtype=np.float64)
+        top = np.array(
+            [self.vehicle.speed_max_mps if a.kind == "vehicle" else self.robot.speed_max_mps for a in agents]
+        )
+        return np.round((0.5 + 0.5 * u[len(agents) :]) * top, 3)
+
+    def spawn_times(self, u: np.ndarray) -> np.ndarray | None:
+        """(n,) repaired spawn times, s, rounded to 1 ms; None when the repair runs past ``t_max_s``."""
+        u = self._check(u)
+        n = len(self.base.agents)
+        speed = self.speeds_mps(u)
+        t = np.round(u[:n] * self.t_max_s, 3)
         free_at: dict[tuple[str, int, int], float] = {}  # entry -> earliest time the next agent may enter
-        for k in sorted(range(self.dim), key=lambda k: (t[k], k)):
+        for k in sorted(range(n), key=lambda k: (t[k], k)):
             a = self.base.agents[k]
             entry = (a.kind, a.route, a.direction)
             if entry in free_at and t[k] < free_at[entry]:
                 t[k] = math.ceil(free_at[entry] * 1000.0) / 1000.0
             if t[k] > self.t_max_s:
                 return None
-            free_at[entry] = t[k] + self._headway_s(a)
+            free_at[entry] = t[k] + self._headway_s(a.kind, speed[k])
         return t
 
-    def _headway_s(self, a) -> float:
-        """Time the agent needs at its initial speed to clear its entry for a follower of its class
+    def _headway_s(self, kind: str, speed_mps: float) -> float:
+        """Time an agent needs at its initial speed to clear its entry for a follower of its class
         (one entry serves one class, so leader and follower have the same length L)."""
-        length = self.vehicle.length_m if a.kind == "vehicle" else self.robot.length_m
-        return (length + HEADWAY_MARGIN_M) / a.speed_mps if a.speed_mps > 0.0 else math.inf
+        length = self.vehicle.length_m if kind == "vehicle" else self.robot.length_m
+        return (length + HEADWAY_MARGIN_M) / speed_mps if speed_mps > 0.0 else math.inf
 
     def scenario(self, u: np.ndarray) -> Scenario | None:
         """The valid scenario a point names, or None when it has none."""
         t = self.spawn_times(u)
         if t is None:
             return None
-        agents = tuple(dataclasses.replace(a, spawn_t_s=float(tk)) for a, tk in zip(self.base.agents, t, strict=True))
+        v = self.speeds_mps(u)
+        agents = tuple(
+            dataclasses.replace(a, spawn_t_s=float(tk), speed_mps=float(vk))
+            for a, tk, vk in zip(self.base.agents, t, v, strict=True)
+        )
         scen = Scenario(agents, density=self.base.density, seed=self.base.seed)
         try:
             return scen.validate(self.world, self.vehicle, self.robot)

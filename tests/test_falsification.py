@@ -421,3 +421,36 @@ def test_paired_script_counts_discordant_episodes(tmp_path):
         text=True,
     )
     assert bad.returncode != 0 and "not paired" in bad.stderr
+
+
+def test_speed_search_maps_into_the_generators_range():
+    base = generate("dense", 4)
+    space = SpawnSpace(base, search_speeds=True)
+    n = len(base.agents)
+    assert space.dim == 2 * n
+    u = np.full(2 * n, 0.3)
+    u[n:] = 0.0
+    # speed coordinate 0 -> half the top speed, to 1 mm/s: 13.89 / 2 = 6.945 m/s for vehicles; 1.389 / 2 = 0.6945 for
+    # robots, which is 0.69449999... in binary, so 0.694
+    assert set(space.speeds_mps(u)) == {6.945, 0.694}
+    u[n:] = 1.0
+    assert set(space.speeds_mps(u)) == {13.89, 1.389}
+    rng = np.random.default_rng(0)
+    valid = 0
+    for _ in range(100):
+        scen = space.scenario(rng.random(2 * n))
+        if scen is None:
+            continue
+        valid += 1
+        for a, b in zip(scen.agents, base.agents, strict=True):
+            top = 13.89 if a.kind == "vehicle" else 1.389
+            assert (a.kind, a.route, a.direction) == (b.kind, b.route, b.direction)
+            assert 0.5 * top - 1e-3 <= a.speed_mps <= top
+    assert valid > 50
+
+
+def test_a_speed_campaign_is_another_campaign(tmp_path):
+    s = run_campaign(_config(budget=4, search_speeds=True), BASE, scripted, CFG, tmp_path)
+    assert s["simulated"] == 4 and s["config"]["search_speeds"]
+    with pytest.raises(CampaignError, match="search_speeds"):
+        run_campaign(_config(budget=4), BASE, scripted, CFG, tmp_path)
