@@ -454,3 +454,16 @@ def test_a_speed_campaign_is_another_campaign(tmp_path):
     assert s["simulated"] == 4 and s["config"]["search_speeds"]
     with pytest.raises(CampaignError, match="search_speeds"):
         run_campaign(_config(budget=4), BASE, scripted, CFG, tmp_path)
+
+
+def test_a_dmps_counterexample_replays_to_its_trace(tmp_path, capsys):
+    # DMPS-MAPPO's trace depends on the batch layout in the last bits (module doc of falsification.rollout), so
+    # this is the controller the recorded layout matters for. Light traffic, 4 episodes; any counterexample will do.
+    out = tmp_path / "dmps"
+    args = ["falsify", "--budget", "4", "--batch-size", "4", "--scenario", "light", "--base-seed", "0"]
+    assert main([*args, "--sampler", "uniform", "--out", str(out)]) == 0
+    files = sorted((out / "counterexamples").glob("ce_*.json"))
+    assert files, "light base seed 0 collided in half of 128 uniform episodes under DMPS-MAPPO; none in 4 is unlikely"
+    capsys.readouterr()
+    assert main(["replay", str(files[0])]) == 0
+    assert json.loads(capsys.readouterr().out)["identical"]
