@@ -125,6 +125,21 @@ def cmd_bench(args) -> int:
         return _bench_dmps(args)
     if args.target == "safety":
         return _bench_safety(args)
+    if args.target == "falsify":
+        from dmps_verify.falsify import bench_falsify
+
+        say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
+        res = bench_falsify(episodes=args.falsify_episodes, repeats=args.repeats, progress=say)
+        if args.json:
+            print(json.dumps(res))
+            return 0
+        console.print(
+            f"bench falsify ({res['episodes']} dense episodes, {res['torch_threads']} threads, median of "
+            f"{res['repeats']}): rollout {res['rollout_s_per_episode']:.3f} s, FCL confirmation "
+            f"{res['confirm_s_per_episode']:.3f} s an episode ({100 * res['confirm_share']:.0f}%); "
+            f"{res['episodes_per_s']:.2f} episodes/s"
+        )
+        return 0
     from dmps_verify.bench import bench_sim
 
     sizes = tuple(int(x) for x in args.batch_sizes.split(","))
@@ -780,8 +795,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--checkpoint", default="")
     s.set_defaults(func=cmd_replay)
 
-    s = sub.add_parser("bench", help="benchmarks (sim, dmps, safety, train)")
-    s.add_argument("target", choices=("sim", "dmps", "safety", "train"))
+    s = sub.add_parser("bench", help="benchmarks (sim, dmps, safety, train, falsify)")
+    s.add_argument("target", choices=("sim", "dmps", "safety", "train", "falsify"))
+    s.add_argument("--falsify-episodes", type=int, default=32, help="bench falsify: dense episodes a repeat")
     s.add_argument("--variants", default="all", help="bench train: comma-separated variants, or all")
     s.add_argument("--iterations", type=int, default=4, help="bench train: timed iterations per density")
     s.add_argument(
@@ -826,6 +842,7 @@ def _check_args(args) -> None:
         "iterations",
         "batched_calls",
         "budget",
+        "falsify_episodes",
         "divergence_states",
         "repeats",
     ):

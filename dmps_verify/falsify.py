@@ -174,3 +174,43 @@ def export_rows(rows: list[EvalRow], path: str | Path) -> Path:
     path = Path(path)
     path.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
     return path
+
+
+def bench_falsify(episodes: int = 32, repeats: int = 3, base_seed: int = 0, progress=None) -> dict:
+    """Per-episode cost of the two parts of a campaign generation, against the shipped DMPS-MAPPO: the batched
+    rollout (simulator, policy, robustness) of ``episodes`` dense episodes at the first uniform points of the
+    campaign's search space, and FCL's confirmation of each. Medians over ``repeats`` timed repeats, after
+    one untimed warm-up repeat."""
+    import statistics
+    import time
+
+    from falsification.rollout import rollout
+    from falsification.samplers import UniformSampler
+    from falsification.space import SpawnSpace
+
+    choice = choose_controller("policy", None)
+    base = generate("dense", base_seed)
+    space = SpawnSpace(base, vehicle=choice.cfg.vehicle, robot=choice.cfg.robot)
+    sampler = UniformSampler(space.dim, 0)
+    scenarios: list[Scenario] = []
+    while len(scenarios) < episodes:
+        scenarios += [s for s in (space.scenario(u) for u in sampler.ask(episodes)) if s is not None]
+    scenarios = scenarios[:episodes]
+    times: dict[str, list[float]] = {"rollout_s_per_episode": [], "confirm_s_per_episode": []}
+    for rep in range(repeats + 1):
+        t0 = time.perf_counter()
+        recs = rollout(scenarios, choice.controller, choice.cfg, len(base.vehicles), len(base.robots))
+        t1 = time.perf_counter()
+        for rec in recs:
+            confirm(rec)
+        t2 = time.perf_counter()
+        if rep:  # the first repeat warms up
+            times["rollout_s_per_episode"].append((t1 - t0) / episodes)
+            times["confirm_s_per_episode"].append((t2 - t1) / episodes)
+        if progress:
+            progress(f"repeat {rep}/{repeats}: rollout {t1 - t0:.1f} s, confirm {t2 - t1:.1f} s")
+    out = {k: statistics.median(v) for k, v in times.items()}
+    out["episodes_per_s"] = 1.0 / (out["rollout_s_per_episode"] + out["confirm_s_per_episode"])
+    out["confirm_share"] = out["confirm_s_per_episode"] / (out["rollout_s_per_episode"] + out["confirm_s_per_episode"])
+    out.update({"episodes": episodes, "repeats": repeats, "torch_threads": torch.get_num_threads(), "samples": times})
+    return out

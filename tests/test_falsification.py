@@ -467,3 +467,11 @@ def test_a_dmps_counterexample_replays_to_its_trace(tmp_path, capsys):
     capsys.readouterr()
     assert main(["replay", str(files[0])]) == 0
     assert json.loads(capsys.readouterr().out)["identical"]
+
+
+def test_bench_falsify_reports_both_parts(capsys):
+    assert main(["bench", "falsify", "--falsify-episodes", "1", "--repeats", "1", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    parts = res["rollout_s_per_episode"] + res["confirm_s_per_episode"]
+    assert res["rollout_s_per_episode"] > 0 and res["confirm_s_per_episode"] > 0
+    assert res["episodes_per_s"] == pytest.approx(1.0 / parts) and 0 < res["confirm_share"] < 1
