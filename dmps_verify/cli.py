@@ -598,7 +598,7 @@ def _one_campaign(config, base, choice, out: Path, label: str):
 def cmd_falsify(args) -> int:
     import dataclasses
 
-    from dmps_verify.falsify import base_scenario, choose_controller
+    from dmps_verify.falsify import base_scenario, campaign_fingerprint, choose_controller
     from falsification.campaign import CampaignConfig, repeat_summary
 
     base = base_scenario(args.scenario, args.base_seed)
@@ -613,6 +613,7 @@ def cmd_falsify(args) -> int:
             base_seed=args.base_seed,
             controller=choice.identity,
             search_speeds=args.search_speeds,
+            code=campaign_fingerprint(),
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None

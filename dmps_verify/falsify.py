@@ -3,6 +3,7 @@ and the re-simulation of a counterexample file to its identical trace."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dmps_verify.evaluate import code_fingerprint, source_digest
 from dmps_verify.simulate import make_controller
 from falsification.confirm import confirm
 from falsification.rollout import replay_layout
@@ -43,6 +45,17 @@ def choose_controller(name: str, checkpoint: str | None) -> ControllerChoice:
         folder = shipped_seeds(name, MODELS_DIR)[0]
     digest = json.loads((folder / "final.json").read_text())["sha256"]
     return ControllerChoice(ctl, ctl.cfg, f"{ctl.variant}:{digest}")
+
+
+def campaign_fingerprint() -> str:
+    """sha256 over the evaluation's code fingerprint and the falsification package's sources (each as
+    ``source_digest``): what a campaign's stored rows depend on besides its identity."""
+    h = hashlib.sha256(code_fingerprint().encode())
+    root = Path(__file__).resolve().parent.parent
+    for f in sorted((root / "falsification").glob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode())
+        h.update(source_digest(f.read_text()).encode())
+    return h.hexdigest()
 
 
 def base_scenario(spec: str, base_seed: int) -> Scenario:

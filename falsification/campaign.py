@@ -58,6 +58,9 @@ class CampaignConfig:
     """What drives the agents, as the caller names it (e.g. a checkpoint's sha256)."""
     search_speeds: bool = False
     """Search the initial speeds too (``SpawnSpace.search_speeds``)."""
+    code: str = ""
+    """Fingerprint of the code that simulates and checks an episode, as the caller computes it: a resume
+    under changed code would mix its results with the stored ones, so it is refused."""
 
     def __post_init__(self):
         if self.budget < 1:
@@ -76,6 +79,8 @@ class CampaignConfig:
         d.pop("budget")
         if not self.search_speeds:  # added later: left out at its default, so that older campaigns resume
             d.pop("search_speeds")
+        if not self.code:  # a caller that computes no fingerprint
+            d.pop("code")
         d["base_scenario"] = base.to_json()
         return d
 

@@ -7,9 +7,10 @@ Order within one step of dt:
    and end; vehicles with a corner beyond a road edge end off-road; agents that reach the end of
    their route finish.
 4. The reward terms are computed (``sim.reward``).
-5. Time advances, and agents due to spawn enter if their entry is clear: no active footprint
-   within the newcomer's full-braking stopping distance (plus 0.5 m) ahead of its entry box.
-   Otherwise they wait, and the wait counts as delay.
+5. Time advances, and agents due to spawn enter if their entry is clear: no footprint of an agent
+   that was active in this step within the newcomer's full-braking stopping distance (plus 0.5 m)
+   ahead of its entry box. An agent that ended in this step still stands at its last pose at this
+   instant, so it blocks the entry too. Otherwise they wait, and the wait counts as delay.
 A scenario whose episode is over (time limit, or nobody left) no longer changes.
 """
 
@@ -92,8 +93,15 @@ class Stepper:
         alive = ((state.status == WAITING) | (state.status == ACTIVE)).any(-1)
         return (state.step >= self.cfg.max_steps) | ~alive
 
-    def spawn(self, batch: ScenarioBatch, state: SimState, running: torch.Tensor) -> SimState:
-        """Enters the agents that are due, when their entry is clear."""
+    def spawn(
+        self, batch: ScenarioBatch, state: SimState, running: torch.Tensor, present: torch.Tensor | None = None
+    ) -> SimState:
+        """Enters the agents that are due, when their entry is clear.
+
+        Args:
+            present: (B, N) the agents whose footprints stand in the world at this instant and so can
+                block an entry; the active ones when omitted. The step passes the agents that acted in
+                it: one that finished, collided or left the road in it is still at its last pose now."""
         t_s = state.step.to(batch.spawn_t_s.dtype) * self.cfg.dt_s
         due = (state.status == WAITING) & (batch.spawn_t_s <= t_s[:, None] + SPAWN_EPS_S) & running[:, None]
         if not bool(due.any()):
@@ -120,7 +128,8 @@ class Stepper:
         )
         n = due.shape[1]
         lower = torch.tril(torch.ones(n, n, dtype=torch.bool), diagonal=-1)
-        blocked = (vs_now & state.active[:, None, :]).any(-1) | (vs_entry & due[:, None, :] & lower).any(-1)
+        present = state.active if present is None else present
+        blocked = (vs_now & present[:, None, :]).any(-1) | (vs_entry & due[:, None, :] & lower).any(-1)
         enter = due & ~blocked
         e2 = enter[..., None]
         return dataclasses.replace(
@@ -255,7 +264,7 @@ class Stepper:
             clipped=state.clipped + n_clipped,
         )
         # 5. spawn for the next step
-        new = self.spawn(batch, new, running)
+        new = self.spawn(batch, new, running, present=acted)
         info = StepInfo(
             reward=terms,
             acted=acted,

@@ -1,5 +1,6 @@
 """Batched stepping equals a per-scenario loop; determinism; reset of one index; sensors."""
 
+import dataclasses
 import math
 
 import pytest
@@ -8,10 +9,11 @@ import torch
 from controllers.scripted import scripted_action
 from sim.config import SimConfig
 from sim.env import IntersectionEnv
+from sim.geometry import pairwise_signed_distance
 from sim.scenario import AgentSpec, Scenario, generate
 from sim.sensors import lidar_scan
 from sim.spaces import PROPRIO_FEATURES
-from sim.state import ACTIVE, WAITING
+from sim.state import ACTIVE, FINISHED, WAITING
 
 D = torch.float64
 
@@ -87,6 +89,36 @@ def test_spawn_waits_for_clear_entry():
         env.step(go, observe=False)
     assert int(env.state.status[0, 1]) == ACTIVE
     assert int(env.state.spawn_step[0, 1]) > 20
+
+
+def test_an_agent_that_ends_in_a_step_blocks_the_entry_it_ends_on():
+    # A vehicle of the eastbound inner lane has drifted into the westbound inner lane and finishes
+    # at x = 60, on that lane's entry, in the very step in which a westbound vehicle is due there.
+    # At that instant its footprint still stands on the entry, so the newcomer waits one step.
+    scen = Scenario((AgentSpec("vehicle", 0.0, 0, 1, 10.0), AgentSpec("vehicle", 0.5, 2, -1, 5.0)))
+    env = IntersectionEnv(SimConfig(lidar_beams=0), n_vehicles=2, n_robots=0, dtype=D)
+    env.reset([scen])
+    coast = torch.zeros(1, 2, 2, dtype=D)
+    for _ in range(4):
+        env.step(coast, observe=False)
+    pos = env.state.pos_m.clone()
+    pos[0, 0] = torch.tensor([59.2, 1.75], dtype=D)
+    env.state = dataclasses.replace(
+        env.state,
+        pos_m=pos,
+        heading_rad=torch.zeros_like(env.state.heading_rad),
+        s_m=torch.tensor([[119.2, 0.0]], dtype=D),
+    )
+    env.step(coast, observe=False)  # t = 0.5 s: vehicle 0 reaches s = 120.2 m and finishes
+    assert int(env.state.status[0, 0]) == FINISHED
+    last = env.state.pos_m[0, 0], env.state.heading_rad[0, 0]
+    entry = env.batch.entry_xy_m[0, 1], env.batch.route_heading_rad[0, 1]
+    half = env.batch.half_extent_m
+    sd = pairwise_signed_distance(torch.stack((last[0], entry[0]))[None], torch.stack((last[1], entry[1]))[None], half)
+    assert float(sd[0, 0, 1]) < -1.0  # the newcomer's entry box overlaps the finished car's last pose
+    assert int(env.state.status[0, 1]) == WAITING
+    env.step(coast, observe=False)
+    assert int(env.state.status[0, 1]) == ACTIVE and int(env.state.spawn_step[0, 1]) == 6
 
 
 def test_lidar_golden():
