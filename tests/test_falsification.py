@@ -15,7 +15,7 @@ import falsification.campaign as campaign_mod
 from controllers.scripted import scripted_action
 from dmps_verify.cli import main
 from dmps_verify.compare import pick_states
-from dmps_verify.falsify import divergence_stage
+from dmps_verify.falsify import campaign_fingerprint, divergence_stage
 from dmps_verify.policies import default_policy
 from dmps_verify.simulate import on_map_of as simulate_on_map_of
 from dmps_verify.simulate import run_episodes
@@ -257,6 +257,8 @@ def test_a_campaign_refuses_other_settings_and_a_changed_store(tmp_path):
     run_campaign(_config(), BASE, scripted, CFG, tmp_path)
     with pytest.raises(CampaignError, match="sampler"):
         run_campaign(_config(sampler="uniform"), BASE, scripted, CFG, tmp_path)
+    with pytest.raises(CampaignError, match="code"):  # stored rows made by other code are not mixed in
+        run_campaign(_config(code="changed"), BASE, scripted, CFG, tmp_path)
     with sqlite3.connect(tmp_path / "campaign.sqlite") as db:
         db.execute("UPDATE evals SET point = '[0.5, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5]' WHERE idx = 5")
     with pytest.raises(CampaignError, match="differs from the stored one"):
@@ -280,6 +282,7 @@ def test_cli_falsify_then_replay_to_the_identical_trace(tmp_path, capsys):
     args = ["falsify", "--budget", "8", "--batch-size", "4", "--scenario", "light", "--base-seed", "3"]
     assert main([*args, "--controller", "scripted", "--sampler", "uniform", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
+    assert summary["config"]["code"] == campaign_fingerprint()  # a resume under changed code is refused
     files = sorted((out / "counterexamples").glob("ce_*.json"))
     assert len(files) == summary["verdicts"].get("confirmed", 0) + summary["verdicts"].get("swept", 0) >= 1
     assert (out / "campaign.png").stat().st_size > 0
