@@ -613,6 +613,7 @@ def cmd_falsify(args) -> int:
             base_seed=args.base_seed,
             controller=choice.identity,
             search_speeds=args.search_speeds,
+            search_routes=args.search_routes,
             code=campaign_fingerprint(),
         )
     except ValueError as exc:
@@ -771,6 +772,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--base-seed", type=int, default=0)
     s.add_argument(
         "--search-speeds", action="store_true", help="search the agents' initial speeds too (50-100%% of top speed)"
+    )
+    s.add_argument(
+        "--search-routes", action="store_true", help="search the agents' lanes and corridors (and robots' directions)"
     )
     s.add_argument("--controller", default="policy", help="policy (default: shipped DMPS-MAPPO), a variant, scripted")
     s.add_argument("--checkpoint", default="", help="with --controller policy: a training output folder")

@@ -58,6 +58,8 @@ class CampaignConfig:
     """What drives the agents, as the caller names it (e.g. a checkpoint's sha256)."""
     search_speeds: bool = False
     """Search the initial speeds too (``SpawnSpace.search_speeds``)."""
+    search_routes: bool = False
+    """Search the agents' routes too (``SpawnSpace.search_routes``)."""
     code: str = ""
     """Fingerprint of the code that simulates and checks an episode, as the caller computes it: a resume
     under changed code would mix its results with the stored ones, so it is refused."""
@@ -72,13 +74,21 @@ class CampaignConfig:
 
     def space(self, base: Scenario, cfg: SimConfig) -> SpawnSpace:
         """The search space this campaign samples."""
-        return SpawnSpace(base, search_speeds=self.search_speeds, vehicle=cfg.vehicle, robot=cfg.robot)
+        return SpawnSpace(
+            base,
+            search_speeds=self.search_speeds,
+            search_routes=self.search_routes,
+            vehicle=cfg.vehicle,
+            robot=cfg.robot,
+        )
 
     def identity(self, base: Scenario) -> dict:
         d = asdict(self)
         d.pop("budget")
         if not self.search_speeds:  # added later: left out at its default, so that older campaigns resume
             d.pop("search_speeds")
+        if not self.search_routes:
+            d.pop("search_routes")
         if not self.code:  # a caller that computes no fingerprint
             d.pop("code")
         d["base_scenario"] = base.to_json()

@@ -2,8 +2,16 @@
 
 A point is a vector ``u`` in the unit cube [0, 1]^D, one coordinate per agent (n agents of the
 base scenario, in its order); coordinate k maps to the spawn time ``u_k * t_max``. Routes and
-directions stay those of the base scenario; its initial speeds too, unless ``search_speeds`` adds
-one more coordinate per agent for them (D = 2n; DESIGN.md section 9's optional dimensions).
+directions stay those of the base scenario, and its initial speeds too, unless the optional
+dimensions of DESIGN.md section 9 are switched on: ``search_speeds`` adds one coordinate per agent
+for its initial speed, and ``search_routes`` one for its route (a vehicle's lane, which fixes its
+direction; a robot's corridor and direction). Their blocks follow the spawn times in that order, so
+D is n, 2n or 3n.
+
+A corridor is a 1D path that two robots travelling it in opposite directions can never pass, so
+the scenario format gives each corridor one direction. The route map repairs that in agent order:
+a robot drawn onto a corridor that an earlier robot travels the other way takes that robot's
+direction.
 
 Spawn times drawn independently often put two agents of the same entry too close: the scenario
 format rejects an agent that would spawn inside an earlier one still at its entry (93% of uniform
@@ -44,6 +52,9 @@ class SpawnSpace:
     search_speeds: bool = False
     """Also search each agent's initial speed: coordinate D + k maps to (0.5 + 0.5 u) of its class's top
     speed, rounded to 1 mm/s (the generator's range); otherwise the base scenario's speeds stay."""
+    search_routes: bool = False
+    """Also search each agent's route: a vehicle's coordinate picks one of the map's lanes (its direction
+    is the lane's), a robot's one of the corridors times the two directions (repaired as the module doc says)."""
     vehicle: VehicleParams = dataclasses.field(default_factory=VehicleParams)
     robot: RobotParams = dataclasses.field(default_factory=RobotParams)
     world: IntersectionMap = dataclasses.field(default_factory=arterial_map)
@@ -54,7 +65,7 @@ class SpawnSpace:
 
     @property
     def dim(self) -> int:
-        return len(self.base.agents) * (2 if self.search_speeds else 1)
+        return len(self.base.agents) * (1 + int(self.search_speeds) + int(self.search_routes))
 
     def _check(self, u) -> np.ndarray:
         u = np.asarray(u, dtype=np.float64)
@@ -73,18 +84,40 @@ class SpawnSpace:
         top = np.array(
             [self.vehicle.speed_max_mps if a.kind == "vehicle" else self.robot.speed_max_mps for a in agents]
         )
-        return np.round((0.5 + 0.5 * u[len(agents) :]) * top, 3)
+        return np.round((0.5 + 0.5 * u[len(agents) : 2 * len(agents)]) * top, 3)
+
+    def routes(self, u: np.ndarray) -> list[tuple[int, int]]:
+        """(route, direction) of every agent: the base scenario's, or the point's route coordinates."""
+        u = self._check(u)
+        agents = self.base.agents
+        if not self.search_routes:
+            return [(a.route, a.direction) for a in agents]
+        n = len(agents)
+        lanes, corridors = self.world.lanes, self.world.corridors
+        taken: dict[int, int] = {}  # corridor -> the direction its first robot travels it
+        out = []
+        for a, x in zip(agents, u[(self.dim - n) :], strict=True):
+            if a.kind == "vehicle":
+                lane = min(int(x * len(lanes)), len(lanes) - 1)
+                out.append((lane, lanes[lane].direction))
+                continue
+            pick = min(int(x * 2 * len(corridors)), 2 * len(corridors) - 1)
+            corridor = pick // 2
+            direction = taken.setdefault(corridor, 1 if pick % 2 == 0 else -1)
+            out.append((corridor, direction))
+        return out
 
     def spawn_times(self, u: np.ndarray) -> np.ndarray | None:
         """(n,) repaired spawn times, s, rounded to 1 ms; None when the repair runs past ``t_max_s``."""
         u = self._check(u)
         n = len(self.base.agents)
         speed = self.speeds_mps(u)
+        routes = self.routes(u)
         t = np.round(u[:n] * self.t_max_s, 3)
         free_at: dict[tuple[str, int, int], float] = {}  # entry -> earliest time the next agent may enter
         for k in sorted(range(n), key=lambda k: (t[k], k)):
             a = self.base.agents[k]
-            entry = (a.kind, a.route, a.direction)
+            entry = (a.kind, *routes[k])
             if entry in free_at and t[k] < free_at[entry]:
                 t[k] = math.ceil(free_at[entry] * 1000.0) / 1000.0
             if t[k] > self.t_max_s:
@@ -105,8 +138,8 @@ class SpawnSpace:
             return None
         v = self.speeds_mps(u)
         agents = tuple(
-            dataclasses.replace(a, spawn_t_s=float(tk), speed_mps=float(vk))
-            for a, tk, vk in zip(self.base.agents, t, v, strict=True)
+            dataclasses.replace(a, spawn_t_s=float(tk), speed_mps=float(vk), route=r, direction=d)
+            for a, tk, vk, (r, d) in zip(self.base.agents, t, v, self.routes(u), strict=True)
         )
         scen = Scenario(agents, density=self.base.density, seed=self.base.seed)
         try:

@@ -24,7 +24,8 @@ sys.path.insert(0, str(ROOT))
 
 from falsification.campaign import clopper_pearson  # noqa: E402
 
-SHARED = ("sampler", "seed", "batch_size", "scenario", "base_seed")
+SHARED = ("sampler", "seed", "batch_size", "scenario", "base_seed", "search_speeds", "search_routes")
+"""Settings that name the episodes; the two optional dimensions are off in a summary that predates them."""
 
 
 def load(folder: Path) -> tuple[dict, dict]:
@@ -50,8 +51,9 @@ def compare(folders: list[Path]) -> dict:
                 f"{f}: sampler {s['config']['sampler']!r} adapts to its controller; episodes are not paired"
             )
         for key in SHARED:
-            if s["config"][key] != ref[key]:
-                raise SystemExit(f"{f}: {key} = {s['config'][key]!r}, not {ref[key]!r} as in {folders[0]}")
+            mine, theirs = s["config"].get(key, False), ref.get(key, False)
+            if mine != theirs:
+                raise SystemExit(f"{f}: {key} = {mine!r}, not {theirs!r} as in {folders[0]}")
     common = sorted(set.intersection(*(set(e) for _, e in loaded)))
     base_eps = loaded[0][1]
     rows = []

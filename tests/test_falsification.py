@@ -26,6 +26,7 @@ from falsification.samplers import SAMPLERS, make_sampler
 from falsification.space import HEADWAY_MARGIN_M, SpawnSpace
 from falsification.store import CampaignError, CampaignStore
 from sim.config import RobotParams, SimConfig
+from sim.map import arterial_map
 from sim.scenario import AgentSpec, Scenario, generate
 from sim.state import ACTIVE, COLLIDED, FINISHED, WAITING
 
@@ -457,6 +458,51 @@ def test_a_speed_campaign_is_another_campaign(tmp_path):
     assert s["simulated"] == 4 and s["config"]["search_speeds"]
     with pytest.raises(CampaignError, match="search_speeds"):
         run_campaign(_config(budget=4), BASE, scripted, CFG, tmp_path)
+
+
+def test_route_search_picks_lanes_and_one_direction_per_corridor():
+    base = generate("dense", 4)
+    n, world = len(base.agents), arterial_map()
+    space = SpawnSpace(base, search_speeds=True, search_routes=True)
+    assert space.dim == 3 * n and SpawnSpace(base, search_routes=True).dim == 2 * n
+    u = np.full(3 * n, 0.3)
+    u[2 * n :] = 0.0  # first lane; first corridor, direction +1
+    assert {(a.kind, r) for a, r in zip(base.agents, space.routes(u), strict=True)} == {
+        ("vehicle", (0, world.lanes[0].direction)),
+        ("robot", (0, 1)),
+    }
+    u[2 * n :] = 1.0  # last lane; last corridor, direction -1
+    last = (len(world.lanes) - 1, world.lanes[-1].direction), (len(world.corridors) - 1, -1)
+    assert set(space.routes(u)) == set(last)
+    # Robots drawn onto one corridor in both directions take the first robot's.
+    robots = [k for k, a in enumerate(base.agents) if a.kind == "robot"]
+    u[2 * n :] = 0.0
+    u[2 * n + robots[1]] = 1.5 / (2 * len(world.corridors))  # corridor 0, direction -1
+    assert space.routes(u)[robots[1]] == (0, 1)
+    rng = np.random.default_rng(1)
+    valid, moved = 0, 0
+    for _ in range(100):
+        scen = space.scenario(rng.random(3 * n))
+        if scen is None:
+            continue
+        valid += 1  # validate() ran: lanes' directions hold, no corridor is travelled both ways
+        moved += sum(a.route != b.route for a, b in zip(scen.agents, base.agents, strict=True))
+        seen = {}
+        for a in scen.agents:
+            if a.kind == "robot":
+                assert seen.setdefault(a.route, a.direction) == a.direction
+    assert valid > 50 and moved > 0
+
+
+def test_a_route_campaign_is_another_campaign(tmp_path):
+    s = run_campaign(_config(budget=4, search_routes=True), BASE, scripted, CFG, tmp_path)
+    assert s["simulated"] == 4 and s["config"]["search_routes"]
+    with pytest.raises(CampaignError, match="search_routes"):
+        run_campaign(_config(budget=4), BASE, scripted, CFG, tmp_path)
+    out = tmp_path / "cli"
+    args = ["falsify", "--budget", "2", "--batch-size", "2", "--scenario", "light", "--base-seed", "3"]
+    assert main([*args, "--controller", "scripted", "--search-routes", "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["config"]["search_routes"]
 
 
 def test_a_dmps_counterexample_replays_to_its_trace(tmp_path, capsys):
