@@ -1,4 +1,4 @@
-"""Dynamics invariants: robots stay on their corridors, speeds stay in bounds, golden steps."""
+"""Dynamics invariants: robots stay on their corridors, speeds stay in bounds, newcomers enter clear, golden steps."""
 
 import math
 
@@ -10,9 +10,10 @@ from hypothesis import strategies as st
 from sim.config import SimConfig
 from sim.dynamics import vehicle_step
 from sim.env import IntersectionEnv
+from sim.geometry import pairwise_signed_distance
 from sim.map import arterial_map
 from sim.scenario import generate
-from sim.state import ACTIVE
+from sim.state import ACTIVE, WAITING
 
 D = torch.float64
 
@@ -110,6 +111,34 @@ def test_robots_on_corridors_and_speeds_bounded(seed, action_seed, scale):
             assert _distance_to_corridor(st_.pos_m[0, k].tolist(), cor) <= 1e-6
             dh = math.remainder(float(st_.heading_rad[0, k]) - cor.heading_rad, math.pi)
             assert abs(dh) <= 1e-9
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000), action_seed=st.integers(0, 2**31 - 1), scale=st.floats(0.0, 1.5))
+def test_a_newcomer_never_enters_onto_a_footprint_standing_at_that_instant(seed, action_seed, scale):
+    # Each step, the agents that entered at its end are compared with every footprint standing at that
+    # instant: the agents that acted in the step (those that ended in it included) and the other newcomers.
+    env = IntersectionEnv(SimConfig(lidar_beams=0), dtype=D)
+    env.reset([generate("dense", seed)])
+    g = torch.Generator().manual_seed(action_seed)
+    bound = torch.tensor([8.0, 0.6], dtype=D)
+    entered_total = 0
+    for _ in range(100):
+        actions = (2 * torch.rand(1, 25, 2, generator=g, dtype=D) - 1) * bound * scale
+        was_waiting = env.state.status[0] == WAITING
+        res = env.step(actions, observe=False)
+        st_ = env.state
+        entered = was_waiting & (st_.status[0] == ACTIVE)
+        standing = res.acted[0] | entered
+        sd = pairwise_signed_distance(st_.pos_m, st_.heading_rad, env.batch.half_extent_m)[0]
+        for i in torch.nonzero(entered).flatten().tolist():
+            others = standing.clone()
+            others[i] = False
+            assert bool((sd[i][others] >= 0.0).all()), f"agent {i} entered at step {int(st_.step[0])} onto another"
+        entered_total += int(entered.sum())
+        if bool(res.done[0]):
+            break
+    assert entered_total > 0
 
 
 def test_nan_action_raises_and_clipping_is_counted():
