@@ -564,7 +564,7 @@ def _progress_bar():
     return Progress(*columns, console=err_console, transient=True)
 
 
-def _one_campaign(config, base, choice, out: Path, label: str):
+def _one_campaign(config, base, choice, out: Path, label: str, backend=None):
     """Runs (or resumes) one campaign under a progress bar; writes evals.json and campaign.png."""
     from dmps_verify.falsify import campaign_plot, export_rows
     from falsification.campaign import run_campaign
@@ -582,7 +582,7 @@ def _one_campaign(config, base, choice, out: Path, label: str):
             bar.update(task, completed=done, description=f"{label}: best {best:+.3f}  collisions {hits}")
 
         try:
-            summary = run_campaign(config, base, choice.controller, choice.cfg, out, progress)
+            summary = run_campaign(config, base, choice.controller, choice.cfg, out, progress, backend)
         except CampaignError as exc:
             raise UsageError(str(exc)) from None
     rows = list(seen)
@@ -596,10 +596,8 @@ def _one_campaign(config, base, choice, out: Path, label: str):
 
 
 def cmd_falsify(args) -> int:
-    import dataclasses
-
-    from dmps_verify.falsify import base_scenario, campaign_fingerprint, choose_controller
-    from falsification.campaign import CampaignConfig, repeat_summary
+    from dmps_verify.falsify import base_scenario, campaign_fingerprint, choose_controller, make_backend
+    from falsification.campaign import CampaignConfig
 
     base = base_scenario(args.scenario, args.base_seed)
     try:
@@ -626,11 +624,38 @@ def cmd_falsify(args) -> int:
         if not (hasattr(choice.controller, "variant") and variant_spec(choice.controller.variant).uses_dmps_model):
             raise UsageError("--divergence-episodes needs a DMPS policy as the controller")
     out = Path(args.out)
+    try:
+        backend = make_backend(
+            args.backend,
+            choice,
+            args.controller,
+            args.checkpoint or None,
+            base,
+            **(
+                {"workers": args.workers, "threads": args.worker_threads, "address": args.ray_address or None}
+                if args.backend == "ray"
+                else {}
+            ),
+        )
+    except (ValueError, RuntimeError) as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        return _falsify(args, config, base, choice, out, backend)
+    finally:
+        backend.close()
+
+
+def _falsify(args, config, base, choice, out: Path, backend) -> int:
+    import dataclasses
+
+    from falsification.campaign import repeat_summary
+
     if args.repeats > 1:
         summaries = []
         for k in range(args.repeats):
             cfg_k = dataclasses.replace(config, seed=args.seed + k)
-            summaries.append(_one_campaign(cfg_k, base, choice, out / f"seed{cfg_k.seed}", f"seed {cfg_k.seed}")[0])
+            folder = out / f"seed{cfg_k.seed}"
+            summaries.append(_one_campaign(cfg_k, base, choice, folder, f"seed {cfg_k.seed}", backend)[0])
         rep = repeat_summary(summaries)
         (out / "repeats.json").write_text(json.dumps(rep, indent=2) + "\n")
         table = Table(title=f"falsification: {args.sampler}, {args.repeats} seeded runs of {args.budget} episodes")
@@ -642,7 +667,7 @@ def cmd_falsify(args) -> int:
         console.print(table)
         console.print(f"wrote {out / 'repeats.json'} and one campaign folder per seed")
         return 0
-    summary, rows = _one_campaign(config, base, choice, out, "episodes")
+    summary, rows = _one_campaign(config, base, choice, out, "episodes", backend)
     console.print(falsify_table(summary, args.sampler))
     console.print(
         f"wrote {out / 'summary.json'}, {out / 'evals.json'}, {out / 'campaign.png'}, {out / 'campaign.sqlite'}"
@@ -779,6 +804,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--controller", default="policy", help="policy (default: shipped DMPS-MAPPO), a variant, scripted")
     s.add_argument("--checkpoint", default="", help="with --controller policy: a training output folder")
     s.add_argument("--out", default="runs/falsify", help="campaign folder; an existing one is resumed")
+    s.add_argument(
+        "--backend", default="local", choices=("local", "ray"), help="where episodes run (ray: pip install .[ray])"
+    )
+    s.add_argument("--workers", type=int, default=2, help="with --backend ray: actors, one chunk of a batch each")
+    s.add_argument("--worker-threads", type=int, default=1, help="with --backend ray: torch threads per actor")
+    s.add_argument("--ray-address", default="", help="with --backend ray: a running cluster (default: start one here)")
     s.add_argument(
         "--divergence-episodes",
         type=int,

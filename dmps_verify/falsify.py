@@ -3,6 +3,7 @@ and the re-simulation of a counterexample file to its identical trace."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from dataclasses import dataclass
@@ -45,6 +46,24 @@ def choose_controller(name: str, checkpoint: str | None) -> ControllerChoice:
         folder = shipped_seeds(name, MODELS_DIR)[0]
     digest = json.loads((folder / "final.json").read_text())["sha256"]
     return ControllerChoice(ctl, ctl.cfg, f"{ctl.variant}:{digest}")
+
+
+def build_controller(name: str, checkpoint: str | None) -> tuple:
+    """``(controller, SimConfig)`` of ``choose_controller``: the factory a Ray worker builds its own from."""
+    choice = choose_controller(name, checkpoint)
+    return choice.controller, choice.cfg
+
+
+def make_backend(kind: str, choice: ControllerChoice, name: str, checkpoint: str | None, base: Scenario, **ray_kw):
+    """The campaign backend the CLI names: ``local`` (this process, ``choice``'s controller) or ``ray``."""
+    from falsification.backends import LocalBackend, RayBackend
+
+    n_v, n_r = len(base.vehicles), len(base.robots)
+    if kind == "local":
+        return LocalBackend(choice.controller, choice.cfg, n_v, n_r)
+    if kind == "ray":
+        return RayBackend(functools.partial(build_controller, name, checkpoint), n_v, n_r, **ray_kw)
+    raise ValueError(f"backend must be local or ray, got {kind!r}")
 
 
 def campaign_fingerprint() -> str:

@@ -1,7 +1,8 @@
 """A falsification campaign: search a base scenario's spawn times for collisions (DESIGN.md section 9).
 
 Each generation the sampler proposes ``batch_size`` points; the valid ones are simulated as one
-batch, every episode is checked with FCL (``falsification.confirm``), and the generation's rows go
+batch (or in chunks on Ray actors, ``falsification.backends``), every episode is checked with FCL
+(``falsification.confirm``), and the generation's rows go
 to the campaign database before the sampler is told the objective (the weighted robustness of
 ``falsification.rollout``, minimised; invalid points rank last). ``budget`` counts simulated
 episodes; invalid points are stored but not counted.
@@ -26,8 +27,8 @@ import numpy as np
 import torch
 from scipy.stats import beta
 
-from falsification.confirm import confirm
-from falsification.rollout import Controller, rollout
+from falsification.backends import LocalBackend
+from falsification.rollout import Controller
 from falsification.samplers import SAMPLERS, make_sampler
 from falsification.space import SpawnSpace
 from falsification.store import CampaignError, CampaignStore, EvalRow
@@ -129,8 +130,9 @@ def _row(idx, gen, member, point, scen, rec, conf) -> EvalRow:
     )
 
 
-def write_counterexample(row: EvalRow, scen: Scenario, config: CampaignConfig, out_dir: Path) -> Path:
-    """The row's episode as a standalone scenario file; ``notes`` hold what ``replay`` checks."""
+def write_counterexample(row: EvalRow, scen: Scenario, config: CampaignConfig, out_dir: Path, threads: int) -> Path:
+    """The row's episode as a standalone scenario file; ``notes`` hold what ``replay`` checks (``threads``:
+    the torch thread count it was simulated at)."""
     notes = {
         "falsification": {
             "campaign": asdict(config),
@@ -142,7 +144,7 @@ def write_counterexample(row: EvalRow, scen: Scenario, config: CampaignConfig, o
             "trace_sha256": row.trace_sha256,
             "batch_size": row.batch_size,
             "batch_row": row.batch_row,
-            "torch_threads": torch.get_num_threads(),
+            "torch_threads": threads,
             "torch": torch.__version__,
             "python_fcl": fcl_version(),
         }
@@ -160,16 +162,21 @@ def run_campaign(
     cfg: SimConfig,
     out_dir: str | Path,
     progress: Callable[[int, list[EvalRow]], None] | None = None,
+    backend=None,
 ) -> dict:
     """Runs (or resumes) the campaign in ``out_dir``; returns its summary (also ``summary.json``).
 
     Args:
         progress: called after each generation with the simulated count and all rows so far.
+        backend: where the episodes run (``falsification.backends``); None simulates them here with
+            ``controller``. The caller closes a backend it passes.
     """
     out = Path(out_dir)
     space = config.space(base, cfg)
     n_v, n_r = len(base.vehicles), len(base.robots)
-    versions = {"python_fcl": fcl_version(), "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+    if backend is None:
+        backend = LocalBackend(controller, cfg, n_v, n_r)
+    versions = {"python_fcl": fcl_version(), "torch": torch.__version__, "torch_threads": backend.threads}
     t0 = time.perf_counter()
     with CampaignStore(out / DB_NAME) as store:
         store.bind(config.identity(base), versions)
@@ -198,17 +205,16 @@ def run_campaign(
                     kept.append(r)
                     simulated += r.valid
             valid = [t for t in todo if t[2] is not None]
-            episodes = rollout([t[2] for t in valid], controller, cfg, n_v, n_r) if valid else []
-            recs = {t[0]: rec for t, rec in zip(valid, episodes, strict=True)}
+            done = dict(zip((t[0] for t in valid), backend.evaluate([t[2] for t in valid]), strict=True))
             new = []
             for m, u, scen in todo:
-                rec = recs.get(m)
-                new.append(_row(next_idx, gen, m, u, scen, rec, confirm(rec) if rec is not None else None))
+                rec, conf = done.get(m, (None, None))
+                new.append(_row(next_idx, gen, m, u, scen, rec, conf))
                 next_idx += 1
             store.append(new)
             for r, (_, _, scen) in zip(new, todo, strict=True):
                 if r.verdict in COUNTEREXAMPLE_VERDICTS:
-                    write_counterexample(r, scen, config, out / "counterexamples")
+                    write_counterexample(r, scen, config, out / "counterexamples", backend.threads)
             resumed += len(kept)
             gen_rows = sorted(kept + new, key=lambda r: r.member)
             rows.extend(gen_rows)
@@ -221,6 +227,7 @@ def run_campaign(
     summary = summarize(rows, config, sampler.estimates_nominal)
     summary["versions"] = versions
     summary["resumed_rows"] = resumed
+    summary["backend"] = backend.describe()
     summary["elapsed_s"] = time.perf_counter() - t0
     summary["threads"] = {"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

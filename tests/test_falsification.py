@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import falsification.campaign as campaign_mod
+import falsification.backends as backends_mod
 from controllers.scripted import scripted_action
 from dmps_verify.cli import main
 from dmps_verify.compare import pick_states
@@ -19,6 +19,7 @@ from dmps_verify.falsify import campaign_fingerprint, divergence_stage
 from dmps_verify.policies import default_policy
 from dmps_verify.simulate import on_map_of as simulate_on_map_of
 from dmps_verify.simulate import run_episodes
+from falsification.backends import chunks
 from falsification.campaign import CampaignConfig, clopper_pearson, repeat_summary, run_campaign
 from falsification.confirm import confirm
 from falsification.rollout import EpisodeRecord, on_map_of, rollout
@@ -232,13 +233,13 @@ def _rows(path):
 
 def test_a_resumed_campaign_equals_an_uninterrupted_one(tmp_path, monkeypatch):
     simulated = []
-    real = campaign_mod.rollout
+    real = backends_mod.rollout
 
     def counting(scens, *a, **k):
         simulated.append(len(scens))
         return real(scens, *a, **k)
 
-    monkeypatch.setattr(campaign_mod, "rollout", counting)
+    monkeypatch.setattr(backends_mod, "rollout", counting)
     whole = run_campaign(_config(budget=10), BASE, scripted, CFG, tmp_path / "a")
     assert sum(simulated) == 10 == whole["simulated"]
     simulated.clear()
@@ -503,6 +504,36 @@ def test_a_route_campaign_is_another_campaign(tmp_path):
     args = ["falsify", "--budget", "2", "--batch-size", "2", "--scenario", "light", "--base-seed", "3"]
     assert main([*args, "--controller", "scripted", "--search-routes", "--out", str(out)]) == 0
     assert json.loads((out / "summary.json").read_text())["config"]["search_routes"]
+
+
+def test_chunks_split_a_batch_contiguously():
+    assert [list(r) for r in chunks(5, 2)] == [[0, 1, 2], [3, 4]]
+    assert [list(r) for r in chunks(2, 4)] == [[0], [1]]
+    assert [len(r) for r in chunks(64, 3)] == [22, 21, 21]
+
+
+def test_a_campaign_on_ray_equals_the_local_one_and_replays_its_chunks(tmp_path, capsys):
+    # The scripted controller's traces do not depend on the batch, so the two backends must agree bit for bit;
+    # each Ray actor simulates a chunk of the batch, and the counterexample records that chunk's layout.
+    pytest.importorskip("ray")
+    args = ["falsify", "--budget", "4", "--batch-size", "4", "--scenario", "light", "--base-seed", "3"]
+    args += ["--controller", "scripted", "--sampler", "uniform"]
+    assert main([*args, "--out", str(tmp_path / "local")]) == 0
+    assert main([*args, "--backend", "ray", "--workers", "2", "--out", str(tmp_path / "ray")]) == 0
+    local, ray_rows = _rows(tmp_path / "local"), _rows(tmp_path / "ray")
+    assert ray_rows == local
+    summary = json.loads((tmp_path / "ray" / "summary.json").read_text())
+    assert summary["backend"] == {"backend": "ray", "workers": 2, "threads": 1, "address": None}
+    files = sorted((tmp_path / "ray" / "counterexamples").glob("ce_*.json"))
+    assert files
+    notes = json.loads(files[0].read_text())["notes"]["falsification"]
+    assert notes["batch_size"] == 2 and notes["torch_threads"] == 1
+    capsys.readouterr()
+    assert main(["replay", str(files[0]), "--controller", "scripted"]) == 0
+    assert json.loads(capsys.readouterr().out)["identical"]
+    # A Ray run resumed on the local backend reads its rows back and simulates nothing more.
+    assert main([*args, "--out", str(tmp_path / "ray")]) == 0
+    assert json.loads((tmp_path / "ray" / "summary.json").read_text())["resumed_rows"] == 4
 
 
 def test_a_dmps_counterexample_replays_to_its_trace(tmp_path, capsys):
