@@ -539,6 +539,20 @@ def falsify_table(summary: dict, sampler: str) -> Table:
             table.add_row(
                 key.replace("_", " "), f"{m['value']:.4f}  ({m['count']}/{m['of']}, 95% CP {lo:.4f}-{hi:.4f})"
             )
+    div = summary.get("divergence")
+    if div:
+        table.add_row(
+            "divergence states compared",
+            f"{div['states']} ({div['mpc_feasible_states']} with a safe action; "
+            + ", ".join(f"{k} {v}" for k, v in sorted(div["classification"].items()))
+            + ")",
+        )
+        if div["best"]:
+            table.add_row(
+                "largest divergence ||a_d - a*||", f"{div['best']['divergence']:.4f} (eval {div['best']['eval_idx']})"
+            )
+        med = div["median_episode_divergence"]
+        table.add_row("median episode divergence", "n/a" if med is None else f"{med:.4f}")
     table.add_row("invalid points (not simulated)", str(summary["invalid"]))
     table.add_row("rows resumed from the database", str(summary["resumed_rows"]))
     return table
@@ -566,7 +580,7 @@ def _progress_bar():
 
 def _one_campaign(config, base, choice, out: Path, label: str, backend=None):
     """Runs (or resumes) one campaign under a progress bar; writes evals.json and campaign.png."""
-    from dmps_verify.falsify import campaign_plot, export_rows
+    from dmps_verify.falsify import campaign_plot, divergence_scorer, export_rows
     from falsification.campaign import run_campaign
     from falsification.store import CampaignError
 
@@ -577,12 +591,23 @@ def _one_campaign(config, base, choice, out: Path, label: str, backend=None):
 
         def progress(done, rows):
             seen[:] = rows
-            best = min((r.weighted for r in rows if r.valid), default=float("inf"))
             hits = sum(r.verdict == "confirmed" for r in rows)
-            bar.update(task, completed=done, description=f"{label}: best {best:+.3f}  collisions {hits}")
+            if config.objective == "divergence":
+                top = max((r.divergence for r in rows if r.divergence is not None), default=0.0)
+                text = f"{label}: divergence {top:.3f}  collisions {hits}"
+            else:
+                best = min((r.weighted for r in rows if r.valid), default=float("inf"))
+                text = f"{label}: best {best:+.3f}  collisions {hits}"
+            bar.update(task, completed=done, description=text)
 
+        scorer = None
+        if config.objective == "divergence":
+            states = bar.add_task("NMPC at critical states", total=None)
+            scorer = divergence_scorer(
+                choice.controller, config.states_per_episode, lambda n: bar.update(states, completed=n)
+            )
         try:
-            summary = run_campaign(config, base, choice.controller, choice.cfg, out, progress, backend)
+            summary = run_campaign(config, base, choice.controller, choice.cfg, out, progress, backend, scorer)
         except CampaignError as exc:
             raise UsageError(str(exc)) from None
     rows = list(seen)
@@ -613,16 +638,19 @@ def cmd_falsify(args) -> int:
             search_speeds=args.search_speeds,
             search_routes=args.search_routes,
             code=campaign_fingerprint(),
+            objective=args.objective,
+            states_per_episode=args.states_per_episode,
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    if args.divergence_episodes:
+    if args.divergence_episodes or args.objective == "divergence":
         from controllers.variants import variant_spec
 
-        if args.repeats > 1:
+        what = "--divergence-episodes" if args.divergence_episodes else "--objective divergence"
+        if args.divergence_episodes and args.repeats > 1:
             raise UsageError("--divergence-episodes runs on one campaign; leave --repeats at 1")
         if not (hasattr(choice.controller, "variant") and variant_spec(choice.controller.variant).uses_dmps_model):
-            raise UsageError("--divergence-episodes needs a DMPS policy as the controller")
+            raise UsageError(f"{what} needs a DMPS policy as the controller")
     out = Path(args.out)
     try:
         backend = make_backend(
@@ -806,6 +834,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="runs/falsify", help="campaign folder; an existing one is resumed")
     s.add_argument(
         "--backend", default="local", choices=("local", "ray"), help="where episodes run (ray: pip install .[ray])"
+    )
+    s.add_argument(
+        "--objective",
+        default="robustness",
+        choices=("robustness", "divergence"),
+        help="minimise the weighted robustness, or maximise DMPS's divergence from the MPC at critical states",
+    )
+    s.add_argument(
+        "--states-per-episode", type=int, default=2, help="with --objective divergence: NMPC solves per episode"
     )
     s.add_argument("--workers", type=int, default=2, help="with --backend ray: actors, one chunk of a batch each")
     s.add_argument("--worker-threads", type=int, default=1, help="with --backend ray: torch threads per actor")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,11 +68,12 @@ def make_backend(kind: str, choice: ControllerChoice, name: str, checkpoint: str
 
 
 def campaign_fingerprint() -> str:
-    """sha256 over the evaluation's code fingerprint and the falsification package's sources (each as
-    ``source_digest``): what a campaign's stored rows depend on besides its identity."""
+    """sha256 over the evaluation's code fingerprint, the falsification package's sources and the comparison
+    the divergence objective runs (each as ``source_digest``): what a campaign's stored rows depend on besides
+    its identity."""
     h = hashlib.sha256(code_fingerprint().encode())
     root = Path(__file__).resolve().parent.parent
-    for f in sorted((root / "falsification").glob("*.py")):
+    for f in [*sorted((root / "falsification").glob("*.py")), root / "dmps_verify" / "compare.py"]:
         h.update(f.relative_to(root).as_posix().encode())
         h.update(source_digest(f.read_text()).encode())
     return h.hexdigest()
@@ -93,7 +95,11 @@ def campaign_plot(rows: list[EvalRow], path: str | Path, title: str) -> Path:
     valid = [r for r in rows if r.valid]
     x = np.arange(1, len(valid) + 1)
     w = np.array([r.weighted for r in valid])
-    fig, ax = plt.subplots(figsize=(8, 4.2))
+    scored = any(r.divergence is not None for r in valid)
+    if scored:
+        fig, (ax, ax_d) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    else:
+        fig, ax = plt.subplots(figsize=(8, 4.2))
     ax.scatter(x, w, s=6, c="0.6", label="episode")
     hit = np.array([r.verdict == "confirmed" for r in valid])
     vr = np.array([r.verdict == "confirmed" and r.vr_collided for r in valid])
@@ -102,12 +108,25 @@ def campaign_plot(rows: list[EvalRow], path: str | Path, title: str) -> Path:
     ax.scatter(x[vr], w[vr], s=12, c="tab:red", label="... vehicle-robot")
     if swept.any():
         ax.scatter(x[swept], w[swept], s=14, marker="x", c="tab:purple", label="swept contact only")
-    ax.plot(x, np.minimum.accumulate(w), c="k", lw=1.2, label="best so far")
+    ax.plot(x, np.minimum.accumulate(w), c="k", lw=1.2, drawstyle="steps-post", label="best so far")
     ax.axhline(0.0, c="k", lw=0.6, ls=":")
-    ax.set_xlabel("simulated episodes")
     ax.set_ylabel("weighted robustness  min d / d_safe")
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=8, loc="upper right")
+    if scored:
+        d = np.array([np.nan if r.divergence is None else r.divergence for r in valid])
+        unsafe = np.array([any(st["safe_mpc"] and not st["safe_dmps"] for st in r.states) for r in valid])
+        ax_d.scatter(x[~unsafe], d[~unsafe], s=8, c="tab:blue", label="episode (DMPS safe at every state)")
+        ax_d.scatter(
+            x[unsafe], d[unsafe], s=14, marker="^", c="tab:red", label="DMPS unsafe where a safe action exists"
+        )
+        best = np.fmax.accumulate(np.nan_to_num(d, nan=0.0))
+        ax_d.plot(x, best, c="k", lw=1.2, drawstyle="steps-post", label="best so far")
+        ax_d.set_ylabel("divergence  max ||a_d - a*|| (normalised)")
+        ax_d.legend(fontsize=8, loc="upper left")
+        ax_d.set_xlabel("simulated episodes")
+    else:
+        ax.set_xlabel("simulated episodes")
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=120)
@@ -196,12 +215,38 @@ def divergence_stage(
     return summary
 
 
+def divergence_scorer(policy, states_per_episode: int, progress: Callable[[int], None] | None = None):
+    """The divergence objective of a campaign (``falsification.campaign.Scorer``), two-stage as DESIGN.md
+    section 9 says: each episode is recorded again under ``policy`` (its observations and nominal actions),
+    its critical and pre-collision states found (``dmps_verify.compare``), and the NMPC solved at
+    ``states_per_episode`` of them only. An episode scores the largest ||a_d - a*|| over its states where the
+    MPC finds a safe action, 0 when it has none; ``progress`` gets the states compared so far."""
+    from dmps_verify import compare as cmp
+
+    done = [0]
+
+    def score(scenarios: list[Scenario], records: list) -> list[tuple[float, list[dict]]]:
+        out = []
+        for scen in scenarios:
+            rows, _ = cmp.sweep([scen], [0], policy, states_per_episode)
+            for r in rows:
+                r.pop("episode")
+            done[0] += len(rows)
+            if progress:
+                progress(done[0])
+            feasible = [r["dmps_to_mpc"] for r in rows if r["safe_mpc"]]
+            out.append((max(feasible, default=0.0), rows))
+        return out
+
+    return score
+
+
 def export_rows(rows: list[EvalRow], path: str | Path) -> Path:
     """Every evaluation's scores and verdict (not its point) as one JSON file, for notebooks and plots."""
     keys = ("idx", "generation", "member", "weighted", "robustness_m", "vr_robustness_m", "collided", "vr_collided")
     doc = {
-        "fields": [*keys, "verdict"],
-        "rows": [[getattr(r, k) for k in keys] + [r.verdict] for r in rows],
+        "fields": [*keys, "verdict", "divergence"],
+        "rows": [[getattr(r, k) for k in keys] + [r.verdict, r.divergence] for r in rows],
     }
     path = Path(path)
     path.write_text(json.dumps(doc, separators=(",", ":")) + "\n")

@@ -1,11 +1,13 @@
-"""A falsification campaign: search a base scenario's spawn times for collisions (DESIGN.md section 9).
+"""A falsification campaign: search a base scenario's spawn times for collisions, or for the states where
+DMPS's correction diverges most from the MPC-optimal safe action (DESIGN.md section 9).
 
 Each generation the sampler proposes ``batch_size`` points; the valid ones are simulated as one
 batch (or in chunks on Ray actors, ``falsification.backends``), every episode is checked with FCL
-(``falsification.confirm``), and the generation's rows go
-to the campaign database before the sampler is told the objective (the weighted robustness of
-``falsification.rollout``, minimised; invalid points rank last). ``budget`` counts simulated
-episodes; invalid points are stored but not counted.
+(``falsification.confirm``), and the generation's rows go to the campaign database before the
+sampler is told the objective: the weighted robustness of ``falsification.rollout``, minimised, or
+under the two-stage divergence objective the caller's scorer, which finds the critical states of each
+cheap rollout and solves the NMPC only there, maximised. Invalid points rank last. ``budget`` counts
+simulated episodes; invalid points are stored but not counted.
 
 Resuming replays the stored generations through the sampler, which gives the same points
 again (checked bit for bit), and simulates only what is missing. Each confirmed collision, and
@@ -15,6 +17,7 @@ each contact found only by the swept check, is also written as a standalone scen
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -37,6 +40,14 @@ from sim.fcl_check import fcl_version
 from sim.scenario import Scenario
 
 COUNTEREXAMPLE_VERDICTS = ("confirmed", "swept")
+OBJECTIVES = ("robustness", "divergence")
+"""``robustness``: the weighted robustness, minimised; ``divergence``: the largest ||a_d - a*|| over an episode's
+compared states (DMPS's corrected action against the MPC-optimal safe one), maximised."""
+
+Scorer = Callable[[list[Scenario], list], list[tuple[float, list[dict]]]]
+"""The divergence objective: (scenarios, their EpisodeRecords) -> per episode (divergence, compared states). The
+caller supplies it (``dmps_verify.falsify.divergence_scorer``: the NMPC and DMPS's correction live above this
+package)."""
 DB_NAME = "campaign.sqlite"
 
 
@@ -64,6 +75,11 @@ class CampaignConfig:
     code: str = ""
     """Fingerprint of the code that simulates and checks an episode, as the caller computes it: a resume
     under changed code would mix its results with the stored ones, so it is refused."""
+    objective: str = "robustness"
+    """One of ``OBJECTIVES``."""
+    states_per_episode: int = 2
+    """Divergence objective: the critical states compared with the NMPC per episode (up to half of them
+    pre-collision states)."""
 
     def __post_init__(self):
         if self.budget < 1:
@@ -72,6 +88,10 @@ class CampaignConfig:
             raise ValueError(f"CampaignConfig.batch_size must be >= 1, got {self.batch_size}")
         if self.sampler not in SAMPLERS:
             raise ValueError(f"CampaignConfig.sampler must be one of {', '.join(SAMPLERS)}, got {self.sampler!r}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"CampaignConfig.objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
+        if self.states_per_episode < 1:
+            raise ValueError(f"CampaignConfig.states_per_episode must be >= 1, got {self.states_per_episode}")
 
     def space(self, base: Scenario, cfg: SimConfig) -> SpawnSpace:
         """The search space this campaign samples."""
@@ -92,6 +112,9 @@ class CampaignConfig:
             d.pop("search_routes")
         if not self.code:  # a caller that computes no fingerprint
             d.pop("code")
+        if self.objective == "robustness":  # the first objective; states_per_episode means nothing to it
+            d.pop("objective")
+            d.pop("states_per_episode")
         d["base_scenario"] = base.to_json()
         return d
 
@@ -163,6 +186,7 @@ def run_campaign(
     out_dir: str | Path,
     progress: Callable[[int, list[EvalRow]], None] | None = None,
     backend=None,
+    scorer: Scorer | None = None,
 ) -> dict:
     """Runs (or resumes) the campaign in ``out_dir``; returns its summary (also ``summary.json``).
 
@@ -170,7 +194,11 @@ def run_campaign(
         progress: called after each generation with the simulated count and all rows so far.
         backend: where the episodes run (``falsification.backends``); None simulates them here with
             ``controller``. The caller closes a backend it passes.
+        scorer: the divergence objective (``Scorer``); required by, and only used under, that objective.
+            It runs here, after each generation's rollouts.
     """
+    if config.objective == "divergence" and scorer is None:
+        raise ValueError("the divergence objective needs a scorer")
     out = Path(out_dir)
     space = config.space(base, cfg)
     n_v, n_r = len(base.vehicles), len(base.robots)
@@ -205,11 +233,19 @@ def run_campaign(
                     kept.append(r)
                     simulated += r.valid
             valid = [t for t in todo if t[2] is not None]
-            done = dict(zip((t[0] for t in valid), backend.evaluate([t[2] for t in valid]), strict=True))
+            evaluated = backend.evaluate([t[2] for t in valid])
+            done = dict(zip((t[0] for t in valid), evaluated, strict=True))
+            scores = {}
+            if config.objective == "divergence" and valid:
+                got = scorer([t[2] for t in valid], [rc[0] for rc in evaluated])
+                scores = dict(zip((t[0] for t in valid), got, strict=True))
             new = []
             for m, u, scen in todo:
                 rec, conf = done.get(m, (None, None))
-                new.append(_row(next_idx, gen, m, u, scen, rec, conf))
+                row = _row(next_idx, gen, m, u, scen, rec, conf)
+                if m in scores:
+                    row = dataclasses.replace(row, divergence=float(scores[m][0]), states=list(scores[m][1]))
+                new.append(row)
                 next_idx += 1
             store.append(new)
             for r, (_, _, scen) in zip(new, todo, strict=True):
@@ -219,7 +255,7 @@ def run_campaign(
             gen_rows = sorted(kept + new, key=lambda r: r.member)
             rows.extend(gen_rows)
             if len(gen_rows) == len(points):  # a whole generation: the sampler learns from it
-                values = np.array([math.inf if r.weighted is None else r.weighted for r in gen_rows])
+                values = np.array([_value(r, config.objective) for r in gen_rows])
                 sampler.tell(points, values)
             gen += 1
             if progress:
@@ -232,6 +268,13 @@ def run_campaign(
     summary["threads"] = {"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _value(row: EvalRow, objective: str) -> float:
+    """What the sampler minimises: the weighted robustness, or minus the divergence; invalid points rank last."""
+    if objective == "divergence":
+        return math.inf if row.divergence is None else -row.divergence
+    return math.inf if row.weighted is None else row.weighted
 
 
 def summarize(rows: list[EvalRow], config: CampaignConfig, estimates_nominal: bool) -> dict:
@@ -263,12 +306,36 @@ def summarize(rows: list[EvalRow], config: CampaignConfig, estimates_nominal: bo
             "verdict": best.verdict,
         },
     }
+    if config.objective == "divergence":
+        out["divergence"] = divergence_summary(valid)
     if estimates_nominal:
         n = len(valid)
         for key, k in (("failure_probability", len(hits)), ("vehicle_robot_failure_probability", len(vr_hits))):
             lo, hi = clopper_pearson(k, n)
             out[key] = {"value": k / n if n else math.nan, "count": k, "of": n, "ci95": [lo, hi]}
     return out
+
+
+def divergence_summary(valid: list[EvalRow], top: int = 10) -> dict:
+    """The divergence objective's figures: per-episode values, the classes of all compared states, and the
+    ``top`` states where DMPS's corrected action lies farthest from the MPC-optimal safe action."""
+    values = [r.divergence for r in valid if r.divergence is not None]
+    states = [{"eval_idx": r.idx, **st} for r in valid for st in r.states]
+    classes: dict[str, int] = {}
+    for st in states:
+        classes[st["classification"]] = classes.get(st["classification"], 0) + 1
+    feasible = [st for st in states if st["safe_mpc"]]
+    best = max((r for r in valid if r.divergence is not None), key=lambda r: r.divergence, default=None)
+    return {
+        "episodes": len(values),
+        "states": len(states),
+        "mpc_feasible_states": len(feasible),
+        "episodes_without_a_feasible_state": sum(not any(st["safe_mpc"] for st in r.states) for r in valid),
+        "median_episode_divergence": float(np.median(values)) if values else None,
+        "best": None if best is None else {"eval_idx": best.idx, "divergence": best.divergence},
+        "classification": classes,
+        "top_states": sorted(feasible, key=lambda st: -st["dmps_to_mpc"])[:top],
+    }
 
 
 def repeat_summary(summaries: list[dict]) -> dict:

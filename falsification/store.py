@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 SCHEMA = """
@@ -31,9 +31,17 @@ CREATE TABLE IF NOT EXISTS evals (
     trace_sha256 TEXT,
     batch_size INTEGER,
     batch_row INTEGER,
+    divergence REAL,              -- divergence objective (maximised): max ||a_d - a*|| over the episode's states
+    states TEXT,                  -- JSON list of the compared states (divergence objective only)
     UNIQUE (generation, member)
 );
 """
+COLUMNS = (
+    "idx, generation, member, point, spawn_t_s, weighted, robustness_m, vr_robustness_m, collided, vr_collided,"
+    " verdict, contacts, trace_sha256, batch_size, batch_row, divergence, states"
+)
+ADDED_COLUMNS = {"divergence": "REAL", "states": "TEXT"}
+"""Columns added after the first campaigns: a database without them gets them, empty, on opening."""
 
 
 class CampaignError(ValueError):
@@ -57,6 +65,10 @@ class EvalRow:
     trace_sha256: str | None
     batch_size: int | None
     batch_row: int | None
+    divergence: float | None = None
+    """The divergence objective's value (None under the robustness objective, or for an invalid point)."""
+    states: list[dict] = field(default_factory=list)
+    """The states the divergence objective compared (``dmps_verify.compare.sweep_row``'s fields)."""
 
     @property
     def valid(self) -> bool:
@@ -78,6 +90,11 @@ class CampaignStore:
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=NORMAL")
         self.db.executescript(SCHEMA)
+        have = {r[1] for r in self.db.execute("PRAGMA table_info(evals)")}
+        with self.db:
+            for name, kind in ADDED_COLUMNS.items():
+                if name not in have:
+                    self.db.execute(f"ALTER TABLE evals ADD COLUMN {name} {kind}")
 
     def close(self) -> None:
         self.db.close()
@@ -107,7 +124,7 @@ class CampaignStore:
                 )
 
     def rows(self) -> list[EvalRow]:
-        cur = self.db.execute("SELECT * FROM evals ORDER BY idx")
+        cur = self.db.execute(f"SELECT {COLUMNS} FROM evals ORDER BY idx")
         out = []
         for r in cur:
             out.append(
@@ -127,6 +144,8 @@ class CampaignStore:
                     trace_sha256=r[12],
                     batch_size=r[13],
                     batch_row=r[14],
+                    divergence=r[15],
+                    states=json.loads(r[16]) if r[16] else [],
                 )
             )
         return out
@@ -135,7 +154,7 @@ class CampaignStore:
         """Adds rows in one transaction."""
         with self.db:
             self.db.executemany(
-                "INSERT INTO evals VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                f"INSERT INTO evals ({COLUMNS}) VALUES ({', '.join('?' * 17)})",
                 [
                     (
                         r.idx,
@@ -153,6 +172,8 @@ class CampaignStore:
                         r.trace_sha256,
                         r.batch_size,
                         r.batch_row,
+                        _num(r.divergence),
+                        json.dumps(r.states) if r.states else None,
                     )
                     for r in rows
                 ],

@@ -12,10 +12,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import falsification.backends as backends_mod
+import falsification.store as store_mod
 from controllers.scripted import scripted_action
 from dmps_verify.cli import main
 from dmps_verify.compare import pick_states
-from dmps_verify.falsify import campaign_fingerprint, divergence_stage
+from dmps_verify.falsify import campaign_fingerprint, divergence_scorer, divergence_stage
 from dmps_verify.policies import default_policy
 from dmps_verify.simulate import on_map_of as simulate_on_map_of
 from dmps_verify.simulate import run_episodes
@@ -534,6 +535,90 @@ def test_a_campaign_on_ray_equals_the_local_one_and_replays_its_chunks(tmp_path,
     # A Ray run resumed on the local backend reads its rows back and simulates nothing more.
     assert main([*args, "--out", str(tmp_path / "ray")]) == 0
     assert json.loads((tmp_path / "ray" / "summary.json").read_text())["resumed_rows"] == 4
+
+
+def _state(d, safe_mpc=True, safe_dmps=True, cls="safe and close"):
+    return {"dmps_to_mpc": d, "safe_mpc": safe_mpc, "safe_dmps": safe_dmps, "classification": cls}
+
+
+def test_the_divergence_objective_is_maximised_and_read_back(tmp_path, monkeypatch):
+    # A scorer that returns minus the weighted robustness makes maximising the divergence the same search as
+    # minimising the robustness: CMA-ES must propose the very same points.
+    calls = []
+
+    def scorer(scens, recs):
+        calls.append(len(scens))
+        return [(-r.weighted, [_state(-r.weighted)]) for r in recs]
+
+    plain = run_campaign(_config(budget=12), BASE, scripted, CFG, tmp_path / "r")
+    div = run_campaign(_config(budget=12, objective="divergence"), BASE, scripted, CFG, tmp_path / "d", scorer=scorer)
+    assert [r[:3] for r in _rows(tmp_path / "r")] == [r[:3] for r in _rows(tmp_path / "d")]
+    assert sum(calls) == 12 and plain["best"] == div["best"]
+    d = div["divergence"]
+    assert d["episodes"] == d["states"] == d["mpc_feasible_states"] == 12
+    assert d["best"]["divergence"] == pytest.approx(-plain["best"]["weighted"])
+    assert d["top_states"][0]["dmps_to_mpc"] == d["best"]["divergence"]
+    # Resumed: read back with its divergence, the scorer not called again.
+    calls.clear()
+    again = run_campaign(_config(budget=12, objective="divergence"), BASE, scripted, CFG, tmp_path / "d", scorer=scorer)
+    assert calls == [] and again["divergence"] == d
+    with pytest.raises(CampaignError, match="objective"):
+        run_campaign(_config(budget=12), BASE, scripted, CFG, tmp_path / "d")
+    with pytest.raises(ValueError, match="scorer"):
+        run_campaign(_config(objective="divergence"), BASE, scripted, CFG, tmp_path / "x")
+
+
+def test_the_divergence_scorer_takes_the_largest_feasible_state(monkeypatch):
+    from dmps_verify import compare
+
+    canned = {
+        "a": [_state(0.3), _state(0.9, safe_mpc=False, cls="no safe action"), _state(0.5, safe_dmps=False)],
+        "b": [_state(0.7, safe_mpc=False, cls="no safe action")],
+        "c": [],
+    }
+
+    def sweep(scens, labels, policy, max_states, progress=None):
+        assert max_states == 3
+        return [{"episode": labels[0], **r} for r in canned[scens[0]]], [{}]
+
+    monkeypatch.setattr(compare, "sweep", sweep)
+    seen = []
+    score = divergence_scorer(None, 3, seen.append)
+    out = score(["a", "b", "c"], [None] * 3)
+    assert [v for v, _ in out] == [0.5, 0.0, 0.0]  # the MPC-infeasible states never count
+    assert out[0][1] == canned["a"] and seen == [3, 4, 4]
+
+
+def test_an_older_campaign_database_gains_the_divergence_columns(tmp_path):
+    path = tmp_path / "campaign.sqlite"
+    with sqlite3.connect(path) as db:
+        db.executescript(
+            store_mod.SCHEMA.replace("    divergence REAL,", "").split("    states TEXT,")[0]
+            + "    UNIQUE (generation, member)\n);"
+        )
+        cols = {r[1] for r in db.execute("PRAGMA table_info(evals)")}
+        assert "divergence" not in cols and "states" not in cols
+        db.execute("INSERT INTO evals (idx, generation, member, point) VALUES (0, 0, 0, '[0.5]')")
+    with CampaignStore(path) as store:
+        (row,) = store.rows()
+        assert row.divergence is None and row.states == [] and not row.valid
+
+
+def test_cli_divergence_objective_needs_a_dmps_policy(tmp_path, capsys):
+    args = ["falsify", "--scenario", "light", "--controller", "scripted", "--objective", "divergence"]
+    assert main([*args, "--out", str(tmp_path / "x")]) == 2
+    assert "--objective divergence needs a DMPS policy" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_cli_divergence_campaign_against_dmps(tmp_path):
+    out = tmp_path / "div"
+    args = ["falsify", "--budget", "2", "--batch-size", "2", "--scenario", "light", "--base-seed", "0"]
+    assert main([*args, "--objective", "divergence", "--states-per-episode", "1", "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["divergence"]["states"] >= 1 and summary["config"]["objective"] == "divergence"
+    doc = json.loads((out / "evals.json").read_text())
+    assert doc["fields"][-1] == "divergence" and any(r[-1] is not None for r in doc["rows"])
 
 
 def test_a_dmps_counterexample_replays_to_its_trace(tmp_path, capsys):
