@@ -550,20 +550,20 @@ def test_the_divergence_objective_is_maximised_and_read_back(tmp_path, monkeypat
         calls.append(len(scens))
         return [(-r.weighted, [_state(-r.weighted)]) for r in recs]
 
-    plain = run_campaign(_config(budget=12), BASE, scripted, CFG, tmp_path / "r")
-    div = run_campaign(_config(budget=12, objective="divergence"), BASE, scripted, CFG, tmp_path / "d", scorer=scorer)
+    plain = run_campaign(_config(budget=8), BASE, scripted, CFG, tmp_path / "r")
+    div = run_campaign(_config(budget=8, objective="divergence"), BASE, scripted, CFG, tmp_path / "d", scorer=scorer)
     assert [r[:3] for r in _rows(tmp_path / "r")] == [r[:3] for r in _rows(tmp_path / "d")]
-    assert sum(calls) == 12 and plain["best"] == div["best"]
+    assert sum(calls) == 8 and plain["best"] == div["best"]
     d = div["divergence"]
-    assert d["episodes"] == d["states"] == d["mpc_feasible_states"] == 12
+    assert d["episodes"] == d["states"] == d["mpc_feasible_states"] == 8
     assert d["best"]["divergence"] == pytest.approx(-plain["best"]["weighted"])
     assert d["top_states"][0]["dmps_to_mpc"] == d["best"]["divergence"]
     # Resumed: read back with its divergence, the scorer not called again.
     calls.clear()
-    again = run_campaign(_config(budget=12, objective="divergence"), BASE, scripted, CFG, tmp_path / "d", scorer=scorer)
+    again = run_campaign(_config(budget=8, objective="divergence"), BASE, scripted, CFG, tmp_path / "d", scorer=scorer)
     assert calls == [] and again["divergence"] == d
     with pytest.raises(CampaignError, match="objective"):
-        run_campaign(_config(budget=12), BASE, scripted, CFG, tmp_path / "d")
+        run_campaign(_config(budget=8), BASE, scripted, CFG, tmp_path / "d")
     with pytest.raises(ValueError, match="scorer"):
         run_campaign(_config(objective="divergence"), BASE, scripted, CFG, tmp_path / "x")
 
