@@ -612,6 +612,12 @@ def _one_campaign(config, base, choice, out: Path, label: str, backend=None):
             raise UsageError(str(exc)) from None
     rows = list(seen)
     export_rows(rows, out / "evals.json")
+    if config.objective == "divergence":  # every compared state, as the sweep's table and plots
+        from dmps_verify.compare import write_sweep
+
+        states = [{"episode": r.idx, **st} for r in rows if r.valid for st in r.states]
+        sweep = write_sweep(states, out / "divergence")
+        (out / "divergence" / "sweep_summary.json").write_text(json.dumps(sweep, indent=1) + "\n")
     title = f"{config.sampler} on {config.scenario} (base seed {config.base_seed}), {choice.identity[:24]}"
     campaign_plot(rows, out / "campaign.png", title)
     bad = summary["verdicts"].get("unconfirmed", 0) + summary["verdicts"].get("missed", 0)

@@ -619,6 +619,8 @@ def test_cli_divergence_campaign_against_dmps(tmp_path):
     assert summary["divergence"]["states"] >= 1 and summary["config"]["objective"] == "divergence"
     doc = json.loads((out / "evals.json").read_text())
     assert doc["fields"][-1] == "divergence" and any(r[-1] is not None for r in doc["rows"])
+    sweep = json.loads((out / "divergence" / "sweep_summary.json").read_text())
+    assert sweep["states"] == summary["divergence"]["states"]
 
 
 def test_a_dmps_counterexample_replays_to_its_trace(tmp_path, capsys):
