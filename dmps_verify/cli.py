@@ -602,9 +602,9 @@ def _one_campaign(config, base, choice, out: Path, label: str, backend=None):
 
         scorer = None
         if config.objective == "divergence":
-            states = bar.add_task("NMPC at critical states", total=None)
+            nmpc_task = bar.add_task("NMPC at critical states", total=None)
             scorer = divergence_scorer(
-                choice.controller, config.states_per_episode, lambda n: bar.update(states, completed=n)
+                choice.controller, config.states_per_episode, lambda n: bar.update(nmpc_task, completed=n)
             )
         try:
             summary = run_campaign(config, base, choice.controller, choice.cfg, out, progress, backend, scorer)
