@@ -55,6 +55,9 @@ class NMPCConfig:
     max_iter: int = 300
     midpoints: bool = True
     """Also constrain the discs at the midpoint of every step (module doc of ``_Built``)."""
+    swept_bound: bool = True
+    """Raise the distance the discs keep at the constrained instants so that they cannot meet between
+    them either (``sample_distance``)."""
     random_starts: int = 2
     """Random initial guesses in addition to the named ones."""
     seed: int = 0
@@ -88,18 +91,46 @@ class MPCProblem:
     prediction: Prediction
     """The obstacles' predicted poses (for the FCL re-check)."""
     sim_cfg: SimConfig
+    obstacles_step_m: np.ndarray
+    """(M,) the largest distance a disc centre moves in one predicted step (steps to or from a parked pose
+    left out)."""
+    obstacles_sag_m: np.ndarray
+    """(M,) the largest distance of a disc centre, moving with its box's interpolated pose, from the chord
+    of its step: offset * (1 - cos(heading change / 2))."""
+
+
+PARKED_ABS_M = 1e3
+"""A predicted pose this far out is parked: off the map (the FCL re-check's rule too)."""
+
+
+def _disc_motion(poses: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) step and sag bounds (``MPCProblem.obstacles_step_m``) of one predicted agent's discs, poses (H+1, 3)."""
+    if len(poses) < 2:
+        return np.zeros(len(offsets)), np.zeros(len(offsets))
+    e = np.stack((np.cos(poses[:, 2]), np.sin(poses[:, 2])), -1)
+    c = poses[:, None, :2] + offsets[None, :, None] * e[:, None, :]  # (H+1, n, 2)
+    on = np.abs(poses[:, 0]) < PARKED_ABS_M
+    both = on[:-1] & on[1:]
+    if not both.any():
+        return np.zeros(len(offsets)), np.zeros(len(offsets))
+    step = np.hypot(*(c[1:] - c[:-1]).transpose(2, 0, 1))[both].max(0)
+    turn = np.abs(np.remainder(poses[1:, 2] - poses[:-1, 2] + np.pi, 2 * np.pi) - np.pi)[both].max()
+    return step, np.abs(offsets) * (1.0 - math.cos(0.5 * turn))
 
 
 def problem_from_scene(scene: Scene, i: int, nominal, prediction: Prediction) -> MPCProblem:
     """The NMPC problem of agent ``i`` given the other agents' predicted poses."""
     h = prediction.poses.shape[0] - 1
-    xy, rr = [], []
+    xy, rr, steps, sags = [], [], [], []
     for m in range(len(prediction.agents)):
         cov = disc_cover(prediction.half_extent_m[m])
         hd = prediction.poses[:, m, 2]
         e = np.stack((np.cos(hd), np.sin(hd)), -1)  # (H+1, 2)
         xy.append(prediction.poses[:, m, None, :2] + cov.offsets_m[None, :, None] * e[:, None, :])
         rr.append(np.full(len(cov.offsets_m), cov.radius_m))
+        step, sag = _disc_motion(prediction.poses[:, m], cov.offsets_m)
+        steps.append(step)
+        sags.append(sag)
     obs_xy = np.concatenate(xy, 1) if xy else np.zeros((h + 1, 0, 2))
     obs_r = np.concatenate(rr) if rr else np.zeros(0)
     veh = bool(scene.is_vehicle[i])
@@ -119,7 +150,53 @@ def problem_from_scene(scene: Scene, i: int, nominal, prediction: Prediction) ->
         route,
         prediction,
         scene.cfg,
+        np.concatenate(steps) if steps else np.zeros(0),
+        np.concatenate(sags) if sags else np.zeros(0),
     )
+
+
+def sample_distance(p: MPCProblem, cfg: NMPCConfig) -> np.ndarray:
+    """(M,) the distance every ego disc centre keeps from each obstacle disc centre at the constrained
+    instants (each step, and each midpoint with ``cfg.midpoints``).
+
+    The radii plus ``cfg.margin_m``, raised by ``cfg.swept_bound`` so that the covers cannot meet between
+    two instants either, on the motion the FCL check assumes (poses interpolated linearly, heading
+    included). Between two instants the relative position of two disc centres moves along a path within
+    ``sag`` of a chord of length ``c``: both ends at distance D keep every point of the chord at least
+    sqrt(D^2 - (c/2)^2) from the other centre, and the path at least that less ``sag``, so
+    D^2 >= (r_ego + r_m + sag)^2 + (c/2)^2 keeps the discs apart. The ego's share is bounded by its
+    fastest reachable speed over the horizon and, for vehicles, the yaw rate at full steering at that speed;
+    the obstacle's is taken from its prediction. A sampled problem without this bound let a vehicle at
+    12 m/s clip a robot between the midpoint and the next step (tests/test_mpc_shield.py, seed 4513).
+    """
+    cov = disc_cover(p.half_extent_m)
+    touch = cov.radius_m + p.obstacles_r
+    need = touch + cfg.margin_m
+    if not cfg.swept_bound or not p.obstacles_r.size:
+        return need
+    chord, sag = between_samples(p, cfg)
+    return np.maximum(need, np.sqrt((touch + sag) ** 2 + (0.5 * chord) ** 2))
+
+
+def between_samples(p: MPCProblem, cfg: NMPCConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) bounds, between two consecutive constrained instants, on the chord and on the sag (distance of
+    the path from that chord) of the relative position of any ego disc centre and each obstacle disc centre
+    (``sample_distance``)."""
+    sc = p.sim_cfg
+    dt, n = sc.dt_s, 2 if cfg.midpoints else 1
+    par = sc.vehicle if p.is_vehicle else sc.robot
+    speed = float(p.x0[3] if p.is_vehicle else p.x0[1])
+    v = min(par.speed_max_mps, max(speed, 0.0) + par.accel_max_mps2 * cfg.horizon * dt)
+    cov = disc_cover(p.half_extent_m)
+    reach = float(np.max(np.abs(cov.offsets_m)))
+    if p.is_vehicle:
+        beta = math.atan(0.5 * math.tan(sc.vehicle.steer_max_rad))
+        turn = v * dt * math.sin(beta) / (0.5 * sc.vehicle.wheelbase_m)  # heading change of one step
+    else:
+        turn = 0.0
+    chord = (v * dt + reach * turn) / n + p.obstacles_step_m / n
+    sag = reach * (1.0 - math.cos(0.5 * turn / n)) + p.obstacles_sag_m
+    return chord, sag
 
 
 def relevant_agents(scene: Scene, i: int, prediction: Prediction, margin_m: float = 0.05) -> np.ndarray:
@@ -238,7 +315,7 @@ def _rollout(p: MPCProblem, controls: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return poses, speeds
 
 
-def _violation(p: MPCProblem, controls: np.ndarray, margin: float, midpoints: bool = False) -> tuple[float, np.ndarray]:
+def _violation(p: MPCProblem, controls: np.ndarray, cfg: NMPCConfig) -> tuple[float, np.ndarray]:
     """Largest constraint violation of ``controls`` under the exact model, and the poses."""
     poses, _ = _rollout(p, controls)
     cov = disc_cover(p.half_extent_m)
@@ -250,10 +327,10 @@ def _violation(p: MPCProblem, controls: np.ndarray, margin: float, midpoints: bo
     discs = discs_of(poses)  # (H+1, n, 2)
     worst = 0.0
     if p.obstacles_r.size:
-        need = (cov.radius_m + p.obstacles_r[None, None, :] + margin) ** 2
+        need = sample_distance(p, cfg)[None, None, :] ** 2
         d2 = ((discs[1:, :, None, :] - p.obstacles_xy[1:, None, :, :]) ** 2).sum(-1)  # (H, n, M)
         worst = max(worst, float((need - d2).max()))
-        if midpoints:
+        if cfg.midpoints:
             mid_obs = 0.5 * (p.obstacles_xy[:-1] + p.obstacles_xy[1:])
             mid = discs_of(0.5 * (poses[:-1] + poses[1:]))
             d2m = ((mid[:, :, None, :] - mid_obs[: len(mid), None, :, :]) ** 2).sum(-1)
@@ -279,7 +356,7 @@ class _Built:
         X = ca.SX.sym("X", nx, h + 1)
         p_x0, p_nom = ca.SX.sym("x0", nx), ca.SX.sym("nom", nu)
         p_obs = ca.SX.sym("obs", 2, (h + 1) * m)
-        p_rsq = ca.SX.sym("rsq", 1, m)  # (r_ego + r_m + margin)^2 per obstacle disc
+        p_rsq = ca.SX.sym("rsq", 1, m)  # sample_distance^2 per obstacle disc
         p_route, p_u0 = ca.SX.sym("route", 3), ca.SX.sym("u0", nu)
         w = ACTION_WEIGHT[:nu]
         dev = U[:, 0] - p_nom
@@ -381,7 +458,7 @@ class _Built:
         obs = np.full((h + 1, m, 2), 1e4)
         obs[:, :n_obs] = p.obstacles_xy[: h + 1]
         rsq = np.zeros(m)
-        rsq[:n_obs] = (self.cover.radius_m + p.obstacles_r + self.cfg.margin_m) ** 2
+        rsq[:n_obs] = sample_distance(p, self.cfg) ** 2
         u0v = np.zeros(nu) if u0 is None else np.asarray(u0, float)[:nu]
         par = np.concatenate(
             (p.x0, p.nominal[:nu], obs.transpose(0, 1, 2).reshape(-1), rsq, np.asarray(p.route, float), u0v)
@@ -460,7 +537,7 @@ def solve_start(
         lam = None
     gx = _states_of(p, np.clip(gu, -1, 1))
     out = built.solve(p, gu, gx, u0=u0, lam=lam)
-    viol, _ = _violation(p, out["controls"], cfg.margin_m, cfg.midpoints)
+    viol, _ = _violation(p, out["controls"], cfg)
     feasible = out["success"] and viol <= cfg.feasibility_tol
     rec = StartRecord(
         name,
@@ -509,7 +586,7 @@ def solve_multistart(
     firsts = np.array([recs[k].first_action for k in feas])
     spread = float(np.max(np.linalg.norm(firsts[:, None] - firsts[None], axis=-1))) if len(feas) > 1 else 0.0
     controls = outs[best]["controls"]
-    _, poses = _violation(p, controls, cfg.margin_m, cfg.midpoints)
+    _, poses = _violation(p, controls, cfg)
     clean, n_contacts = fcl_recheck(p, poses) if fcl else (None, 0)
     return MPCResult(
         recs[best].first_action.copy(),

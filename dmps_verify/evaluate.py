@@ -15,7 +15,7 @@ import itertools
 import json
 import math
 import statistics
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from dmps_verify.policies import MODELS_DIR, load_policy, shipped_seeds
@@ -102,18 +102,70 @@ def source_digest(source: str) -> str:
     return ast.dump(tree, include_attributes=False)
 
 
-def code_fingerprint() -> str:
-    """sha256 over the sources an evaluation rollout runs (sim/, controllers/, and the policy loader
-    and episode runner), each as ``source_digest``: a cached evaluation is reused only while none of
-    them has changed."""
-    root = Path(__file__).resolve().parent.parent
-    files = sorted([*(root / "sim").glob("*.py"), *(root / "controllers").glob("*.py")])
-    files += [root / "dmps_verify" / "policies.py", root / "dmps_verify" / "simulate.py"]
+PROJECT_PACKAGES = ("sim", "controllers", "dmps_verify", "falsification")
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _module_file(name: str) -> Path | None:
+    base = ROOT.joinpath(*name.split("."))
+    for f in (base.with_suffix(".py"), base / "__init__.py"):
+        if f.is_file():
+            return f
+    return None
+
+
+def import_closure(roots: Iterable[Path]) -> list[Path]:
+    """The project's source files that ``roots`` import, directly or through one another, the roots included.
+
+    Static: every import statement counts, at module level or inside a function, and so does each package
+    on the way to a module (its ``__init__.py`` runs first). A relative import is refused, so that nothing
+    escapes the closure unseen."""
+    seen: set[Path] = set()
+    todo = [Path(r).resolve() for r in roots]
+    while todo:
+        f = todo.pop()
+        if f in seen:
+            continue
+        seen.add(f)
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    raise ValueError(f"{f}: relative import on line {node.lineno}")
+                names = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+            else:
+                continue
+            for name in names:
+                parts = name.split(".")
+                if parts[0] not in PROJECT_PACKAGES:
+                    continue
+                for k in range(1, len(parts) + 1):
+                    m = _module_file(".".join(parts[:k]))
+                    if m is not None:
+                        todo.append(m)
+    return sorted(seen)
+
+
+def sources_digest(files: Iterable[Path]) -> str:
+    """sha256 over the files' paths and ``source_digest``s."""
     h = hashlib.sha256()
     for f in files:
-        h.update(f.relative_to(root).as_posix().encode())
+        h.update(f.relative_to(ROOT).as_posix().encode())
         h.update(source_digest(f.read_text()).encode())
     return h.hexdigest()
+
+
+def evaluation_sources() -> list[Path]:
+    """The sources an evaluation rollout runs: the policy loader and the episode runner, and everything
+    of the project they import (``import_closure``)."""
+    return import_closure([ROOT / "dmps_verify" / "policies.py", ROOT / "dmps_verify" / "simulate.py"])
+
+
+def code_fingerprint() -> str:
+    """``sources_digest`` of ``evaluation_sources``: a cached evaluation is reused only while none of them
+    has changed, and edits elsewhere (the NMPC, the falsification engine, the CLI) leave it valid."""
+    return sources_digest(evaluation_sources())
 
 
 def evaluate(

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dmps_verify.evaluate import code_fingerprint, source_digest
+from dmps_verify.evaluate import code_fingerprint, import_closure, sources_digest
 from dmps_verify.simulate import make_controller
 from falsification.confirm import confirm
 from falsification.rollout import replay_layout
@@ -67,15 +67,19 @@ def make_backend(kind: str, choice: ControllerChoice, name: str, checkpoint: str
     raise ValueError(f"backend must be local or ray, got {kind!r}")
 
 
-def campaign_fingerprint() -> str:
-    """sha256 over the evaluation's code fingerprint, the falsification package's sources and the comparison
-    the divergence objective runs (each as ``source_digest``): what a campaign's stored rows depend on besides
-    its identity."""
-    h = hashlib.sha256(code_fingerprint().encode())
+def campaign_sources() -> list[Path]:
+    """The sources a campaign's stored rows depend on besides its identity: the falsification package, the
+    campaign driver of this module and the comparison the divergence objective runs, with everything of
+    the project they import (``import_closure``; the NMPC among them)."""
     root = Path(__file__).resolve().parent.parent
-    for f in [*sorted((root / "falsification").glob("*.py")), root / "dmps_verify" / "compare.py"]:
-        h.update(f.relative_to(root).as_posix().encode())
-        h.update(source_digest(f.read_text()).encode())
+    here = Path(__file__).resolve()
+    return import_closure([*sorted((root / "falsification").glob("*.py")), here, root / "dmps_verify" / "compare.py"])
+
+
+def campaign_fingerprint() -> str:
+    """sha256 over the evaluation's code fingerprint and ``sources_digest`` of ``campaign_sources``."""
+    h = hashlib.sha256(code_fingerprint().encode())
+    h.update(sources_digest(campaign_sources()).encode())
     return h.hexdigest()
 
 

@@ -1,16 +1,20 @@
-"""Closed loop with exact predictions: the MPC-shielded agent never overlaps under FCL (issue 4)."""
+"""Closed loop with exact predictions: the MPC-shielded agent never overlaps under FCL (issue 4).
+
+One case costs about a second (15 steps of the multi-start NMPC), so the default run checks the property on
+40 drawn cases and ``pytest -m slow`` on 500; ``dmps-verify shield-check`` measures both shields on 200."""
 
 from __future__ import annotations
 
+import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from dmps_verify.shield_check import make_case, run_case
 
+SEEDS = st.integers(0, 2**31 - 1)
 
-@settings(max_examples=200, deadline=None)
-@given(st.integers(0, 2**31 - 1))
-def test_mpc_shield_never_overlaps_with_exact_predictions(seed):
+
+def check_mpc_shield_never_overlaps(seed: int) -> None:
     """Others on fixed, known constant-velocity lines; a feasible start (the whole-run NMPC has a
     solution); the shield keeps its last feasible plan when a solve fails. No FCL overlap at any
     step, and none between steps. (The CBF's rate on the same cases is measured by ``dmps-verify shield-check``.)"""
@@ -21,6 +25,19 @@ def test_mpc_shield_never_overlaps_with_exact_predictions(seed):
     # Between steps too, by rotation-aware dense sampling of each step's motion (FCL's CCD is
     # translation-only per sub-step; its extra hits on turning vehicles are reported, not asserted).
     assert res["swept_contacts_sampled"] == 0, (seed, res)
+
+
+@settings(max_examples=40, deadline=None)
+@given(SEEDS)
+def test_mpc_shield_never_overlaps_with_exact_predictions(seed):
+    check_mpc_shield_never_overlaps(seed)
+
+
+@pytest.mark.slow
+@settings(max_examples=500, deadline=None)
+@given(SEEDS)
+def test_mpc_shield_never_overlaps_on_500_cases(seed):
+    check_mpc_shield_never_overlaps(seed)
 
 
 def test_cases_are_deterministic_and_conflicting():

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controllers.nmpc import NMPCConfig, default_starts, problem_from_scene, safe_continuation, solve_multistart
 from controllers.scene import cv_prediction, disc_cover, scene_from_agents
@@ -95,3 +97,72 @@ def test_fixed_first_action_mode():
     assert not safe_continuation(p, np.array([1.0, 0.0]), cfg).feasible  # needs u0 <= 5/12
     ok = safe_continuation(p, np.array([0.3, 0.0]), cfg)
     assert ok.feasible and ok.action[0] == pytest.approx(0.3)
+
+
+def _lerp(p0: np.ndarray, p1: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(F, 3) poses interpolated as the FCL check does (heading along the shorter way)."""
+    dh = np.remainder(p1[2] - p0[2] + np.pi, 2 * np.pi) - np.pi
+    return np.stack((p0[0] + f * (p1[0] - p0[0]), p0[1] + f * (p1[1] - p0[1]), p0[2] + f * dh), -1)
+
+
+def _centres(poses: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(F, n, 2) disc centres of boxes at poses (F, 3)."""
+    e = np.stack((np.cos(poses[:, 2]), np.sin(poses[:, 2])), -1)
+    return poses[:, None, :2] + offsets[None, :, None] * e[:, None, :]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.sampled_from(["vehicle", "robot"]),
+    st.floats(0.0, 1.0),
+    st.sampled_from(["vehicle", "robot"]),
+    st.floats(0.0, 1.0),
+    st.floats(-0.3, 0.3),
+    st.integers(0, 2**31 - 1),
+    st.booleans(),
+)
+def test_between_sample_bounds_hold_on_the_interpolated_motion(
+    ego_kind, ego_speed, other_kind, other_speed, yaw, seed, bang_bang
+):
+    """``between_samples``'s chord and sag bound the relative motion of every disc pair between two
+    constrained instants, on any inputs the ego may take and on the motion FCL checks (poses interpolated
+    linearly): the distance there never falls below the bound that ``sample_distance`` relies on."""
+    from controllers.nmpc import _rollout, between_samples
+    from controllers.scene import Prediction
+
+    rng = np.random.default_rng(seed)
+    par = {"vehicle": CFG.vehicle, "robot": CFG.robot}
+    ego = dict(kind=ego_kind, x=-20.0, y=-5.25, heading=0.0, speed=ego_speed * par[ego_kind].speed_max_mps)
+    if ego_kind == "robot":
+        ego.update(x=-4.0, y=-9.0, heading=math.pi / 2, s=2.0)
+    else:
+        ego["steer"] = 0.0
+    other = dict(kind=other_kind, x=-10.0, y=-1.75, heading=math.pi, speed=0.0)
+    scene = scene_from_agents([ego, other], CFG)
+    cfg = NMPCConfig(horizon=8)
+    # The other agent turns at a constant rate at a constant speed (any prediction will do).
+    k = np.arange(cfg.horizon + 1)
+    v_o, hd = other_speed * par[other_kind].speed_max_mps, math.pi + yaw * k
+    step = np.cumsum(np.r_[0.0, np.full(cfg.horizon, v_o * CFG.dt_s)])
+    poses = np.stack((other["x"] + step * np.cos(hd), other["y"] + step * np.sin(hd), hd), -1)[:, None]
+    pred = Prediction(np.array([1]), poses, scene.half_extent_m[1:], "replay")
+    p = problem_from_scene(scene, 0, np.array([1.0, 0.0]), pred)
+    controls = rng.uniform(-1, 1, (cfg.horizon, 2))
+    if bang_bang:  # full acceleration and full steering, where the bounds are tightest
+        controls = np.sign(controls)
+    ego_poses, _ = _rollout(p, controls)
+    chord, sag = between_samples(p, cfg)
+    own, obs = disc_cover(p.half_extent_m), disc_cover(scene.half_extent_m[1])
+    f = np.linspace(0.0, 1.0, 65)
+    for t in range(cfg.horizon):
+        e = _centres(_lerp(ego_poses[t], ego_poses[t + 1], f), own.offsets_m)  # (F, n, 2)
+        o = _centres(_lerp(poses[t, 0], poses[t + 1, 0], f), obs.offsets_m)  # (F, m, 2)
+        c = p.obstacles_xy[t : t + 2]  # the obstacle's disc centres at the two steps
+        o_samples = {0: c[0], 32: 0.5 * (c[0] + c[1]), 64: c[1]}  # what the NLP constrains
+        for a, b in ((0, 32), (32, 64)):
+            d_a = np.linalg.norm(e[a][:, None] - o_samples[a][None], axis=-1)  # (n, m)
+            d_b = np.linalg.norm(e[b][:, None] - o_samples[b][None], axis=-1)
+            dense = np.linalg.norm(e[a : b + 1, :, None] - o[a : b + 1, None], axis=-1).min(0)
+            ends = np.minimum(d_a, d_b)
+            lower = np.sqrt(np.maximum(ends**2 - (0.5 * chord) ** 2, 0.0)) - sag
+            assert np.all(dense >= lower - 1e-9), (t, a, dense, lower)

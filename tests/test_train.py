@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import math
+import os
 from pathlib import Path
 
 import pytest
@@ -649,6 +650,40 @@ def test_fingerprint_ignores_prose_but_not_code():
     # A string that is not a docstring is code.
     assert source_digest('x = 1\n"a"\n') != source_digest('x = 1\n"b"\n')
     assert source_digest('"""Module doc."""\nx = 1\n') == source_digest("x = 1\n")
+
+
+LOADED = """
+import json, sys
+from dmps_verify.simulate import make_controller, run_episodes, scenarios_for
+from sim.config import SimConfig
+for name in ("dmps", "am", "cbf"):
+    ctrl = make_controller(name, SimConfig())
+    run_episodes(scenarios_for("light", 1, 0), ctrl, getattr(ctrl, "cfg", SimConfig()), batch_size=1)
+print(json.dumps([m.__file__ for m in list(sys.modules.values()) if getattr(m, "__file__", None)]))
+"""
+
+
+def test_the_evaluation_fingerprint_covers_every_project_module_an_evaluation_loads(tmp_path):
+    import subprocess
+    import sys
+
+    from dmps_verify.evaluate import PROJECT_PACKAGES, ROOT, evaluation_sources, import_closure
+    from dmps_verify.falsify import campaign_sources
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", LOADED], capture_output=True, text=True, cwd=ROOT, env=env)
+    assert done.returncode == 0, done.stderr
+    loaded = {Path(f).resolve() for f in json.loads(done.stdout.splitlines()[-1])}
+    project = {f for f in loaded if f.is_relative_to(ROOT) and f.relative_to(ROOT).parts[0] in PROJECT_PACKAGES}
+    covered = set(evaluation_sources())
+    assert project <= covered, sorted(str(f) for f in project - covered)
+    assert ROOT / "dmps_verify" / "train.py" in covered  # the policies' action rules live there
+    assert ROOT / "controllers" / "nmpc.py" not in covered  # the NMPC never runs in an evaluation
+    assert ROOT / "controllers" / "nmpc.py" in campaign_sources()  # ... but the divergence objective's does
+    bad = tmp_path / "rel.py"
+    bad.write_text("def f():\n    from . import x\n")
+    with pytest.raises(ValueError, match="relative import"):
+        import_closure([bad])
 
 
 def test_held_action_replay_keeps_the_newest_states_and_survives_a_resume(tmp_path):
