@@ -5,8 +5,8 @@ Each step the shield solves the NMPC of ``controllers.nmpc`` from the agent's cu
 solve fails it executes the next input of the last feasible plan, and brakes fully once that plan
 is used up. With exact predictions (the other agents follow fixed, known trajectories) and a plan
 that covers the rest of the run, the kept plan stays feasible, so the shielded agent's disc cover,
-and with it its box, stays clear at every step: the closed-loop property ``tests/test_mpc_shield``
-checks with FCL.
+and with it its box, stays clear at every step, and between steps too (the sample distances of
+``controllers.nmpc.sample_distance``): the closed-loop property ``tests/test_mpc_shield`` checks with FCL.
 """
 
 from __future__ import annotations

@@ -273,6 +273,7 @@ def bench_safety(
       neighbour) over the consecutive steps, obstacles at constant velocity. Cold: IPOPT from
       holding the nominal action. Warm: from the previous step's solution and multipliers, shifted.
       Multi-start: 6 starts (nominal, brake, DMPS, CBF, 2 random) plus the FCL re-check.
+      ``nmpc_h10_no_swept_bound_warm`` repeats the warm H = 10 solves without ``NMPCConfig.swept_bound``.
     """
     import numpy as np
 
@@ -350,8 +351,10 @@ def bench_safety(
     cands.sort()
     chosen = [c for c in cands if c[3]][: nmpc_agents // 2] + [c for c in cands if not c[3]][: nmpc_agents // 2]
     extra: dict = {"nmpc_iterations": {}, "nmpc_feasible_share": {}}
-    for key, horizon in (("h10", 10), ("h30", 30)):
-        cfg = NMPCConfig(horizon=horizon)
+    # h10_no_swept_bound: the same solves with the sample distances of radii plus margin only (no
+    # ``NMPCConfig.swept_bound``), so that the run itself gives the cost of that bound as a ratio.
+    for key, horizon, bound in (("h10", 10, True), ("h10_no_swept_bound", 10, False), ("h30", 30, True)):
+        cfg = NMPCConfig(horizon=horizon, swept_bound=bound)
         cold, warm, iters_c, iters_w, feas = [], [], [], [], []
         for _, b, i, _veh in chosen:
             say(f"nmpc H={horizon} agent {b}/{i}")
@@ -361,7 +364,7 @@ def bench_safety(
                 if not scene.active[i]:
                     break
                 p = problem_for(scene, i, nom[i], cfg)
-                if horizon == 10:
+                if key == "h10":
                     rec, _ = solve_start(p, p.nominal, cfg, "nominal")
                     cold.append(rec.solve_ms * 1e-3)
                     iters_c.append(rec.iterations)

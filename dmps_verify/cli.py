@@ -408,7 +408,13 @@ def cmd_shield_check(args) -> int:
 
     with Progress(console=err_console, transient=True) as bar:
         task = bar.add_task("closed-loop cases", total=args.cases)
-        res = shield_report(args.cases, args.steps, args.seed, progress=lambda n: bar.update(task, completed=n))
+        res = shield_report(
+            args.cases,
+            args.steps,
+            args.seed,
+            progress=lambda n: bar.update(task, completed=n),
+            swept_bound=not args.no_swept_bound,
+        )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "shield_check.json").write_text(json.dumps(res, indent=1) + "\n")
@@ -819,6 +825,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--cases", type=int, default=200)
     s.add_argument("--steps", type=int, default=15, help="steps per case (the NMPC horizon covers the run)")
     s.add_argument("--seed", type=int, default=0, help="first case seed")
+    s.add_argument(
+        "--no-swept-bound",
+        action="store_true",
+        help="the NMPC keeps only radii plus margin at its sampled instants (NMPCConfig.swept_bound off)",
+    )
     s.add_argument("--out", default="docs/results")
     s.set_defaults(func=cmd_shield_check)
 

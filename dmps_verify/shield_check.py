@@ -111,14 +111,15 @@ def _scene(case: ClosedLoopCase, ego: dict, k: int, cfg: SimConfig):
     return scene_from_agents(agents, cfg)
 
 
-def run_case(case: ClosedLoopCase, shield: str, cfg: SimConfig = SimConfig()) -> dict:
+def run_case(case: ClosedLoopCase, shield: str, cfg: SimConfig = SimConfig(), swept_bound: bool = True) -> dict:
     """Runs one shield ("mpc" or "cbf") on the case; returns the FCL verdict and counters.
 
     ``feasible_start`` is False (and nothing else is run) when the MPC finds no solution from the
-    first state; the case then does not count for either shield.
+    first state; the case then does not count for either shield. ``swept_bound`` is the NMPC's
+    (``NMPCConfig.swept_bound``).
     """
     dt = cfg.dt_s
-    n_cfg = NMPCConfig(horizon=case.steps)
+    n_cfg = NMPCConfig(horizon=case.steps, swept_bound=swept_bound)
     mpc = MPCShield(n_cfg)
     cbf = CBFFilter()
     e = case.ego
@@ -170,14 +171,17 @@ def run_case(case: ClosedLoopCase, shield: str, cfg: SimConfig = SimConfig()) ->
     return out
 
 
-def shield_report(n_cases: int = 200, steps: int = 15, first_seed: int = 0, progress=None) -> dict:
-    """Both shields on the first ``n_cases`` cases with a feasible start (seeds from ``first_seed``)."""
+def shield_report(
+    n_cases: int = 200, steps: int = 15, first_seed: int = 0, progress=None, swept_bound: bool = True
+) -> dict:
+    """Both shields on the first ``n_cases`` cases with a feasible start (seeds from ``first_seed``); the
+    start's feasibility and the MPC shield use the NMPC with or without ``swept_bound``."""
     from sim.metrics import wilson_interval
 
     rows, seed, skipped = [], first_seed, 0
     while len(rows) < n_cases:
         case = make_case(seed, steps)
-        m = run_case(case, "mpc")
+        m = run_case(case, "mpc", swept_bound=swept_bound)
         if m["feasible_start"]:
             c = run_case(case, "cbf")
             rows.append({"seed": seed, "ego": case.ego["kind"], "mpc": m, "cbf": c})
@@ -196,6 +200,7 @@ def shield_report(n_cases: int = 200, steps: int = 15, first_seed: int = 0, prog
         "cases": len(rows),
         "infeasible_starts_skipped": skipped,
         "steps": steps,
+        "swept_bound": swept_bound,
         "seeds": [first_seed, seed - 1],
         "mpc_overlap": rate("mpc", "overlap"),
         "cbf_overlap": rate("cbf", "overlap"),

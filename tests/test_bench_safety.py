@@ -6,7 +6,16 @@ import json
 
 from dmps_verify.cli import main
 
-KEYS = ("dmps", "cbf_osqp", "cbf_cvxpy", "nmpc_h10_cold", "nmpc_h10_warm", "nmpc_h30_warm", "nmpc_multistart")
+KEYS = (
+    "dmps",
+    "cbf_osqp",
+    "cbf_cvxpy",
+    "nmpc_h10_cold",
+    "nmpc_h10_warm",
+    "nmpc_h10_no_swept_bound_warm",
+    "nmpc_h30_warm",
+    "nmpc_multistart",
+)
 
 
 def test_bench_safety_json(capfd):

@@ -44,3 +44,17 @@ def test_cases_are_deterministic_and_conflicting():
     a, b = make_case(5), make_case(5)
     assert a.ego == b.ego and a.others == b.others
     assert 1 <= len(a.others) <= 3
+
+
+def test_shield_check_cli_reports_both_shields_with_and_without_the_swept_bound(tmp_path):
+    import json
+
+    from dmps_verify.cli import main
+
+    for flag, bound in (([], True), (["--no-swept-bound"], False)):
+        out = tmp_path / str(bound)
+        assert main(["shield-check", "--cases", "2", *flag, "--out", str(out)]) == 0
+        res = json.loads((out / "shield_check.json").read_text())
+        assert res["cases"] == len(res["rows"]) == 2 and res["swept_bound"] is bound
+        for key in ("mpc_overlap", "cbf_overlap", "mpc_swept_sampled_cases"):
+            assert res[key]["of"] == 2
