@@ -182,43 +182,55 @@ def between_samples(p: MPCProblem, cfg: NMPCConfig) -> tuple[np.ndarray, np.ndar
     """(M,) bounds, between two consecutive constrained instants, on the chord and on the sag (distance of
     the path from that chord) of the relative position of any ego disc centre and each obstacle disc centre
     (``sample_distance``)."""
-    sc = p.sim_cfg
-    dt, n = sc.dt_s, 2 if cfg.midpoints else 1
-    par = sc.vehicle if p.is_vehicle else sc.robot
     speed = float(p.x0[3] if p.is_vehicle else p.x0[1])
+    chord, sag = _ego_between(p.is_vehicle, speed, p.half_extent_m, p.sim_cfg, cfg)
+    n = 2 if cfg.midpoints else 1
+    return chord + p.obstacles_step_m / n, sag + p.obstacles_sag_m
+
+
+def _ego_between(is_vehicle: bool, speed: float, half_extent_m, sc: SimConfig, cfg: NMPCConfig) -> tuple[float, float]:
+    """The ego's share of ``between_samples``: its fastest reachable speed over the horizon and, for vehicles,
+    the yaw rate at full steering at that speed bound how far and how curved its disc centres move."""
+    dt, n = sc.dt_s, 2 if cfg.midpoints else 1
+    par = sc.vehicle if is_vehicle else sc.robot
     v = min(par.speed_max_mps, max(speed, 0.0) + par.accel_max_mps2 * cfg.horizon * dt)
-    cov = disc_cover(p.half_extent_m)
-    reach = float(np.max(np.abs(cov.offsets_m)))
-    if p.is_vehicle:
+    reach = float(np.max(np.abs(disc_cover(half_extent_m).offsets_m)))
+    if is_vehicle:
         beta = math.atan(0.5 * math.tan(sc.vehicle.steer_max_rad))
         turn = v * dt * math.sin(beta) / (0.5 * sc.vehicle.wheelbase_m)  # heading change of one step
     else:
         turn = 0.0
-    chord = (v * dt + reach * turn) / n + p.obstacles_step_m / n
-    sag = reach * (1.0 - math.cos(0.5 * turn / n)) + p.obstacles_sag_m
-    return chord, sag
+    return (v * dt + reach * turn) / n, reach * (1.0 - math.cos(0.5 * turn / n))
 
 
-def relevant_agents(scene: Scene, i: int, prediction: Prediction, margin_m: float = 0.05) -> np.ndarray:
+def relevant_agents(scene: Scene, i: int, prediction: Prediction, cfg: NMPCConfig = NMPCConfig()) -> np.ndarray:
     """The agents of ``prediction`` that agent ``i`` could touch within the horizon.
 
     Agent i cannot move farther than ``v_max * t`` by time t, so an agent whose every disc stays
-    farther than that, plus both cover extents and the margin, from i's start at every predicted
-    step can be left out of the NLP without changing its solution. (Conservative: speed-capped
-    reach, no dynamics.)
+    farther than that, plus both cover extents and the most a sample distance exceeds the radii
+    (the margin, or with ``cfg.swept_bound`` sag + chord / 2 where that is more), from i's start at
+    every predicted step can be left out of the NLP without changing its solution. (Conservative:
+    speed-capped reach, no dynamics.)
     """
-    cfg = scene.cfg
-    v_max = cfg.vehicle.speed_max_mps if scene.is_vehicle[i] else cfg.robot.speed_max_mps
+    sc = scene.cfg
+    veh = bool(scene.is_vehicle[i])
+    v_max = sc.vehicle.speed_max_mps if veh else sc.robot.speed_max_mps
     own = disc_cover(scene.half_extent_m[i])
     own_extent = float(np.max(np.abs(own.offsets_m))) + own.radius_m
     h = prediction.poses.shape[0] - 1
-    reach = v_max * np.arange(h + 1) * cfg.dt_s + own_extent + margin_m  # (H + 1,)
+    reach = v_max * np.arange(h + 1) * sc.dt_s + own_extent  # (H + 1,)
+    chord_e, sag_e = _ego_between(veh, float(scene.speed_mps[i]), scene.half_extent_m[i], sc, cfg)
+    n = 2 if cfg.midpoints else 1
     keep = []
     for m in range(len(prediction.agents)):
         cov = disc_cover(prediction.half_extent_m[m])
         extent = float(np.max(np.abs(cov.offsets_m))) + cov.radius_m
+        slack = cfg.margin_m
+        if cfg.swept_bound:
+            step, sag = _disc_motion(prediction.poses[:, m], cov.offsets_m)
+            slack = max(slack, float(np.max(sag_e + sag + 0.5 * (chord_e + step / n))))
         d = np.hypot(*(prediction.poses[:, m, :2] - scene.pos_m[i]).T)  # centre distance per step
-        if np.any(d <= reach + extent):
+        if np.any(d <= reach + extent + slack):
             keep.append(m)
     return np.asarray(keep, dtype=int)
 
@@ -231,7 +243,7 @@ def problem_for(
     if prediction is None:
         others = np.array([j for j in np.nonzero(scene.active)[0] if j != i], dtype=int)
         prediction = cv_prediction(scene, others, cfg.horizon)
-    keep = relevant_agents(scene, i, prediction, cfg.margin_m)
+    keep = relevant_agents(scene, i, prediction, cfg)
     pruned = Prediction(
         prediction.agents[keep], prediction.poses[:, keep], prediction.half_extent_m[keep], prediction.source
     )
