@@ -62,6 +62,11 @@ class NMPCConfig:
     """Random initial guesses in addition to the named ones."""
     seed: int = 0
 
+    @property
+    def instants_per_step(self) -> int:
+        """Constrained instants per step: the step's end, and its midpoint with ``midpoints``."""
+        return 2 if self.midpoints else 1
+
     def __post_init__(self) -> None:
         if self.horizon < 1:
             raise ValueError("NMPCConfig.horizon must be >= 1")
@@ -103,12 +108,17 @@ PARKED_ABS_M = 1e3
 """A predicted pose this far out is parked: off the map (the FCL re-check's rule too)."""
 
 
-def _disc_motion(poses: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(n,) step and sag bounds (``MPCProblem.obstacles_step_m``) of one predicted agent's discs, poses (H+1, 3)."""
+def disc_centres(poses: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(K, n, 2) centres of a disc cover's discs (``offsets`` along the heading) at poses (K, 3)."""
+    e = np.stack((np.cos(poses[:, 2]), np.sin(poses[:, 2])), -1)
+    return poses[:, None, :2] + offsets[None, :, None] * e[:, None, :]
+
+
+def _disc_motion(poses: np.ndarray, offsets: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) step and sag bounds (``MPCProblem.obstacles_step_m``) of one predicted agent's discs: poses (H+1, 3),
+    the discs' ``offsets`` and their centres ``c`` (H+1, n, 2)."""
     if len(poses) < 2:
         return np.zeros(len(offsets)), np.zeros(len(offsets))
-    e = np.stack((np.cos(poses[:, 2]), np.sin(poses[:, 2])), -1)
-    c = poses[:, None, :2] + offsets[None, :, None] * e[:, None, :]  # (H+1, n, 2)
     on = np.abs(poses[:, 0]) < PARKED_ABS_M
     both = on[:-1] & on[1:]
     if not both.any():
@@ -124,11 +134,9 @@ def problem_from_scene(scene: Scene, i: int, nominal, prediction: Prediction) ->
     xy, rr, steps, sags = [], [], [], []
     for m in range(len(prediction.agents)):
         cov = disc_cover(prediction.half_extent_m[m])
-        hd = prediction.poses[:, m, 2]
-        e = np.stack((np.cos(hd), np.sin(hd)), -1)  # (H+1, 2)
-        xy.append(prediction.poses[:, m, None, :2] + cov.offsets_m[None, :, None] * e[:, None, :])
+        xy.append(disc_centres(prediction.poses[:, m], cov.offsets_m))
         rr.append(np.full(len(cov.offsets_m), cov.radius_m))
-        step, sag = _disc_motion(prediction.poses[:, m], cov.offsets_m)
+        step, sag = _disc_motion(prediction.poses[:, m], cov.offsets_m, xy[-1])
         steps.append(step)
         sags.append(sag)
     obs_xy = np.concatenate(xy, 1) if xy else np.zeros((h + 1, 0, 2))
@@ -184,14 +192,13 @@ def between_samples(p: MPCProblem, cfg: NMPCConfig) -> tuple[np.ndarray, np.ndar
     (``sample_distance``)."""
     speed = float(p.x0[3] if p.is_vehicle else p.x0[1])
     chord, sag = _ego_between(p.is_vehicle, speed, p.half_extent_m, p.sim_cfg, cfg)
-    n = 2 if cfg.midpoints else 1
-    return chord + p.obstacles_step_m / n, sag + p.obstacles_sag_m
+    return chord + p.obstacles_step_m / cfg.instants_per_step, sag + p.obstacles_sag_m
 
 
 def _ego_between(is_vehicle: bool, speed: float, half_extent_m, sc: SimConfig, cfg: NMPCConfig) -> tuple[float, float]:
     """The ego's share of ``between_samples``: its fastest reachable speed over the horizon and, for vehicles,
     the yaw rate at full steering at that speed bound how far and how curved its disc centres move."""
-    dt, n = sc.dt_s, 2 if cfg.midpoints else 1
+    dt, n = sc.dt_s, cfg.instants_per_step
     par = sc.vehicle if is_vehicle else sc.robot
     v = min(par.speed_max_mps, max(speed, 0.0) + par.accel_max_mps2 * cfg.horizon * dt)
     reach = float(np.max(np.abs(disc_cover(half_extent_m).offsets_m)))
@@ -220,15 +227,15 @@ def relevant_agents(scene: Scene, i: int, prediction: Prediction, cfg: NMPCConfi
     h = prediction.poses.shape[0] - 1
     reach = v_max * np.arange(h + 1) * sc.dt_s + own_extent  # (H + 1,)
     chord_e, sag_e = _ego_between(veh, float(scene.speed_mps[i]), scene.half_extent_m[i], sc, cfg)
-    n = 2 if cfg.midpoints else 1
     keep = []
     for m in range(len(prediction.agents)):
         cov = disc_cover(prediction.half_extent_m[m])
         extent = float(np.max(np.abs(cov.offsets_m))) + cov.radius_m
         slack = cfg.margin_m
         if cfg.swept_bound:
-            step, sag = _disc_motion(prediction.poses[:, m], cov.offsets_m)
-            slack = max(slack, float(np.max(sag_e + sag + 0.5 * (chord_e + step / n))))
+            poses = prediction.poses[:, m]
+            step, sag = _disc_motion(poses, cov.offsets_m, disc_centres(poses, cov.offsets_m))
+            slack = max(slack, float(np.max(sag_e + sag + 0.5 * (chord_e + step / cfg.instants_per_step))))
         d = np.hypot(*(prediction.poses[:, m, :2] - scene.pos_m[i]).T)  # centre distance per step
         if np.any(d <= reach + extent + slack):
             keep.append(m)
@@ -331,12 +338,7 @@ def _violation(p: MPCProblem, controls: np.ndarray, cfg: NMPCConfig) -> tuple[fl
     """Largest constraint violation of ``controls`` under the exact model, and the poses."""
     poses, _ = _rollout(p, controls)
     cov = disc_cover(p.half_extent_m)
-
-    def discs_of(pz):
-        e = np.stack((np.cos(pz[:, 2]), np.sin(pz[:, 2])), -1)
-        return pz[:, None, :2] + cov.offsets_m[None, :, None] * e[:, None, :]  # (K, n, 2)
-
-    discs = discs_of(poses)  # (H+1, n, 2)
+    discs = disc_centres(poses, cov.offsets_m)  # (H+1, n, 2)
     worst = 0.0
     if p.obstacles_r.size:
         need = sample_distance(p, cfg)[None, None, :] ** 2
@@ -344,7 +346,7 @@ def _violation(p: MPCProblem, controls: np.ndarray, cfg: NMPCConfig) -> tuple[fl
         worst = max(worst, float((need - d2).max()))
         if cfg.midpoints:
             mid_obs = 0.5 * (p.obstacles_xy[:-1] + p.obstacles_xy[1:])
-            mid = discs_of(0.5 * (poses[:-1] + poses[1:]))
+            mid = disc_centres(0.5 * (poses[:-1] + poses[1:]), cov.offsets_m)
             d2m = ((mid[:, :, None, :] - mid_obs[: len(mid), None, :, :]) ** 2).sum(-1)
             worst = max(worst, float((need - d2m).max()))
     if p.is_vehicle:
@@ -409,7 +411,7 @@ class _Built:
         self.cover = cov
         edge = ROAD_EDGE_Y_M - cov.radius_m
 
-        def disc_centres(state):
+        def sym_disc_centres(state):
             if is_vehicle:
                 cx, cy, psi = state[0], state[1], state[2]
                 return [(cx + o * ca.cos(psi), cy + o * ca.sin(psi)) for o in cov.offsets_m]
@@ -418,7 +420,7 @@ class _Built:
 
         for k in range(1, h + 1):
             ob = p_obs[:, k * m : (k + 1) * m]
-            for cxd, cyd in disc_centres(X[:, k]):
+            for cxd, cyd in sym_disc_centres(X[:, k]):
                 g.append(((cxd - ob[0, :]) ** 2 + (cyd - ob[1, :]) ** 2 - p_rsq).T)
                 lbg.append(np.zeros(m))
                 ubg.append(np.full(m, np.inf))
@@ -431,7 +433,7 @@ class _Built:
             # averaged), so a fast pass between two clear samples is caught too.
             for k in range(h):
                 ob = 0.5 * (p_obs[:, k * m : (k + 1) * m] + p_obs[:, (k + 1) * m : (k + 2) * m])
-                for cxd, cyd in disc_centres(0.5 * (X[:, k] + X[:, k + 1])):
+                for cxd, cyd in sym_disc_centres(0.5 * (X[:, k] + X[:, k + 1])):
                     g.append(((cxd - ob[0, :]) ** 2 + (cyd - ob[1, :]) ** 2 - p_rsq).T)
                     lbg.append(np.zeros(m))
                     ubg.append(np.full(m, np.inf))

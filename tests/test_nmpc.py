@@ -100,15 +100,10 @@ def test_fixed_first_action_mode():
 
 
 def _lerp(p0: np.ndarray, p1: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(F, 3) poses interpolated as the FCL check does (heading along the shorter way)."""
-    dh = np.remainder(p1[2] - p0[2] + np.pi, 2 * np.pi) - np.pi
-    return np.stack((p0[0] + f * (p1[0] - p0[0]), p0[1] + f * (p1[1] - p0[1]), p0[2] + f * dh), -1)
+    """(F, 3) poses interpolated as the FCL check does (``sim.fcl_check._lerp_pose``)."""
+    from sim.fcl_check import _lerp_pose
 
-
-def _centres(poses: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """(F, n, 2) disc centres of boxes at poses (F, 3)."""
-    e = np.stack((np.cos(poses[:, 2]), np.sin(poses[:, 2])), -1)
-    return poses[:, None, :2] + offsets[None, :, None] * e[:, None, :]
+    return np.array([_lerp_pose(p0, p1, float(x)) for x in f])
 
 
 @settings(max_examples=60, deadline=None)
@@ -127,7 +122,7 @@ def test_between_sample_bounds_hold_on_the_interpolated_motion(
     """``between_samples``'s chord and sag bound the relative motion of every disc pair between two
     constrained instants, on any inputs the ego may take and on the motion FCL checks (poses interpolated
     linearly): the distance there never falls below the bound that ``sample_distance`` relies on."""
-    from controllers.nmpc import _rollout, between_samples
+    from controllers.nmpc import _rollout, between_samples, disc_centres
     from controllers.scene import Prediction
 
     rng = np.random.default_rng(seed)
@@ -155,8 +150,8 @@ def test_between_sample_bounds_hold_on_the_interpolated_motion(
     own, obs = disc_cover(p.half_extent_m), disc_cover(scene.half_extent_m[1])
     f = np.linspace(0.0, 1.0, 65)
     for t in range(cfg.horizon):
-        e = _centres(_lerp(ego_poses[t], ego_poses[t + 1], f), own.offsets_m)  # (F, n, 2)
-        o = _centres(_lerp(poses[t, 0], poses[t + 1, 0], f), obs.offsets_m)  # (F, m, 2)
+        e = disc_centres(_lerp(ego_poses[t], ego_poses[t + 1], f), own.offsets_m)  # (F, n, 2)
+        o = disc_centres(_lerp(poses[t, 0], poses[t + 1, 0], f), obs.offsets_m)  # (F, m, 2)
         c = p.obstacles_xy[t : t + 2]  # the obstacle's disc centres at the two steps
         o_samples = {0: c[0], 32: 0.5 * (c[0] + c[1]), 64: c[1]}  # what the NLP constrains
         for a, b in ((0, 32), (32, 64)):
