@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from controllers.nmpc import NMPCConfig, default_starts, problem_from_scene, safe_continuation, solve_multistart
@@ -106,23 +106,10 @@ def _lerp(p0: np.ndarray, p1: np.ndarray, f: np.ndarray) -> np.ndarray:
     return np.array([_lerp_pose(p0, p1, float(x)) for x in f])
 
 
-@settings(max_examples=60, deadline=None)
-@given(
-    st.sampled_from(["vehicle", "robot"]),
-    st.floats(0.0, 1.0),
-    st.sampled_from(["vehicle", "robot"]),
-    st.floats(0.0, 1.0),
-    st.floats(-0.3, 0.3),
-    st.integers(0, 2**31 - 1),
-    st.booleans(),
-)
-def test_between_sample_bounds_hold_on_the_interpolated_motion(
-    ego_kind, ego_speed, other_kind, other_speed, yaw, seed, bang_bang
-):
-    """``between_samples``'s chord and sag bound the relative motion of every disc pair between two
-    constrained instants, on any inputs the ego may take and on the motion FCL checks (poses interpolated
-    linearly): the distance there never falls below the bound that ``sample_distance`` relies on."""
-    from controllers.nmpc import _rollout, between_samples, disc_centres
+def _between_case(ego_kind, ego_speed, other_kind, other_speed, yaw, seed, bang_bang):
+    """An ego under random (or bang-bang) controls and another agent turning at a constant rate at a constant
+    speed (any prediction will do): the scene, the other's poses (H+1, 1, 3), the ego's poses (H+1, 3)."""
+    from controllers.nmpc import _rollout
     from controllers.scene import Prediction
 
     rng = np.random.default_rng(seed)
@@ -134,18 +121,31 @@ def test_between_sample_bounds_hold_on_the_interpolated_motion(
         ego["steer"] = 0.0
     other = dict(kind=other_kind, x=-10.0, y=-1.75, heading=math.pi, speed=0.0)
     scene = scene_from_agents([ego, other], CFG)
-    cfg = NMPCConfig(horizon=8)
-    # The other agent turns at a constant rate at a constant speed (any prediction will do).
-    k = np.arange(cfg.horizon + 1)
+    horizon = NMPCConfig(horizon=8).horizon
+    k = np.arange(horizon + 1)
     v_o, hd = other_speed * par[other_kind].speed_max_mps, math.pi + yaw * k
-    step = np.cumsum(np.r_[0.0, np.full(cfg.horizon, v_o * CFG.dt_s)])
+    step = np.cumsum(np.r_[0.0, np.full(horizon, v_o * CFG.dt_s)])
     poses = np.stack((other["x"] + step * np.cos(hd), other["y"] + step * np.sin(hd), hd), -1)[:, None]
-    pred = Prediction(np.array([1]), poses, scene.half_extent_m[1:], "replay")
-    p = problem_from_scene(scene, 0, np.array([1.0, 0.0]), pred)
-    controls = rng.uniform(-1, 1, (cfg.horizon, 2))
+    controls = rng.uniform(-1, 1, (horizon, 2))
     if bang_bang:  # full acceleration and full steering, where the bounds are tightest
         controls = np.sign(controls)
-    ego_poses, _ = _rollout(p, controls)
+    p = problem_from_scene(
+        scene, 0, np.array([1.0, 0.0]), Prediction(np.array([1]), poses, scene.half_extent_m[1:], "replay")
+    )
+    ego_poses, _ = _rollout(p, controls)  # the obstacles do not enter the rollout
+    return scene, poses, ego_poses
+
+
+def _assert_between_bounds(scene, poses: np.ndarray, ego_poses: np.ndarray) -> None:
+    """Between every two constrained instants, every ego-obstacle disc pair on the interpolated motion keeps at
+    least sqrt(D^2 - (chord / 2)^2) - sag, D the smaller of its distances at the two instants."""
+    from controllers.nmpc import between_samples, disc_centres
+    from controllers.scene import Prediction
+
+    cfg = NMPCConfig(horizon=len(ego_poses) - 1)
+    p = problem_from_scene(
+        scene, 0, np.array([1.0, 0.0]), Prediction(np.array([1]), poses, scene.half_extent_m[1:], "replay")
+    )
     chord, sag = between_samples(p, cfg)
     own, obs = disc_cover(p.half_extent_m), disc_cover(scene.half_extent_m[1])
     f = np.linspace(0.0, 1.0, 65)
@@ -161,3 +161,60 @@ def test_between_sample_bounds_hold_on_the_interpolated_motion(
             ends = np.minimum(d_a, d_b)
             lower = np.sqrt(np.maximum(ends**2 - (0.5 * chord) ** 2, 0.0)) - sag
             assert np.all(dense >= lower - 1e-9), (t, a, dense, lower)
+
+
+MOTION = (
+    st.sampled_from(["vehicle", "robot"]),
+    st.floats(0.0, 1.0),
+    st.sampled_from(["vehicle", "robot"]),
+    st.floats(0.0, 1.0),
+    st.floats(-0.3, 0.3),
+    st.integers(0, 2**31 - 1),
+    st.booleans(),
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(*MOTION)
+def test_between_sample_bounds_hold_on_the_interpolated_motion(
+    ego_kind, ego_speed, other_kind, other_speed, yaw, seed, bang_bang
+):
+    """``between_samples``'s chord and sag bound the relative motion of every disc pair between two
+    constrained instants, on any inputs the ego may take and on the motion FCL checks (poses interpolated
+    linearly): the distance there never falls below the bound that ``sample_distance`` relies on."""
+    scene, poses, ego_poses = _between_case(ego_kind, ego_speed, other_kind, other_speed, yaw, seed, bang_bang)
+    _assert_between_bounds(scene, poses, ego_poses)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    *MOTION,
+    st.integers(0, 7),
+    st.floats(0.0, 1.0),
+    st.floats(-math.pi, math.pi),
+    st.floats(0.2, 3.0),
+)
+# Tight spots that random draws seldom reach: a vehicle at full speed and full steering passes a parked agent
+# beside the middle of a chord, where the ego's turn adds to how far its front disc moves (each of these fails
+# when the turn's share of the chord is left out of ``_ego_between``).
+@example("vehicle", 1.0, "vehicle", 0.0, 0.0, 415597316, True, 5, 0.25, math.pi / 2, 0.36478147363379704)
+@example("vehicle", 1.0, "robot", 0.0, 0.0, 143082649, True, 2, 0.25, -math.pi / 2, 1.304298534546398)
+@example("vehicle", 1.0, "robot", 0.0, 0.0, 1035007762, True, 6, 0.25, -math.pi / 2, 0.9430170580594197)
+def test_between_sample_bounds_hold_beside_the_ego_path(
+    ego_kind, ego_speed, other_kind, other_speed, yaw, seed, bang_bang, t, f, bearing, gap
+):
+    """The same bound with the other agent's centre placed ``gap`` from the ego's front disc, at ``bearing`` from
+    the ego's heading, at a drawn moment between two steps: passing pairs, where the chord term is tight (drawn
+    far apart, most pairs never pass)."""
+    from controllers.nmpc import disc_centres
+    from sim.fcl_check import _lerp_pose
+
+    scene, poses, ego_poses = _between_case(ego_kind, ego_speed, other_kind, other_speed, yaw, seed, bang_bang)
+    front = disc_cover(scene.half_extent_m[0]).offsets_m.max(keepdims=True)
+    pose = np.array([_lerp_pose(ego_poses[t], ego_poses[t + 1], f)])
+    anchor = disc_centres(pose, front)[0, 0]
+    here = np.array(_lerp_pose(poses[t, 0], poses[t + 1, 0], f)[:2])
+    poses = poses.copy()
+    side = pose[0, 2] + bearing  # bearing from the ego's heading
+    poses[:, 0, :2] += anchor + gap * np.array([math.cos(side), math.sin(side)]) - here
+    _assert_between_bounds(scene, poses, ego_poses)
