@@ -559,6 +559,13 @@ def falsify_table(summary: dict, sampler: str) -> Table:
             )
         med = div["median_episode_divergence"]
         table.add_row("median episode divergence", "n/a" if med is None else f"{med:.4f}")
+        if "unsafe_correction_probability" in div:
+            m = div["unsafe_correction_probability"]
+            lo, hi = m["ci95"]
+            table.add_row(
+                "episodes with an unsafe correction",
+                f"{m['value']:.4f}  ({m['count']}/{m['of']}, 95% CP {lo:.4f}-{hi:.4f})",
+            )
     table.add_row("invalid points (not simulated)", str(summary["invalid"]))
     table.add_row("rows resumed from the database", str(summary["resumed_rows"]))
     return table

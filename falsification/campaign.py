@@ -307,7 +307,7 @@ def summarize(rows: list[EvalRow], config: CampaignConfig, estimates_nominal: bo
         },
     }
     if config.objective == "divergence":
-        out["divergence"] = divergence_summary(valid)
+        out["divergence"] = divergence_summary(valid, estimates_nominal=estimates_nominal)
     if estimates_nominal:
         n = len(valid)
         for key, k in (("failure_probability", len(hits)), ("vehicle_robot_failure_probability", len(vr_hits))):
@@ -316,9 +316,20 @@ def summarize(rows: list[EvalRow], config: CampaignConfig, estimates_nominal: bo
     return out
 
 
-def divergence_summary(valid: list[EvalRow], top: int = 10) -> dict:
+UNSAFE_CLASSES = ("under-corrected", "wrong direction")
+"""The classes (``dmps_verify.compare``) where DMPS's corrected action is unsafe and the MPC has a safe one."""
+
+
+def divergence_summary(valid: list[EvalRow], top: int = 10, estimates_nominal: bool = False) -> dict:
     """The divergence objective's figures: per-episode values, the classes of all compared states, and the
-    ``top`` states where DMPS's corrected action lies farthest from the MPC-optimal safe action."""
+    ``top`` states where DMPS's corrected action lies farthest from the MPC-optimal safe action.
+
+    With ``estimates_nominal`` (a non-adaptive sampler), ``unsafe_correction_probability`` estimates, under the
+    nominal spawn-time distribution, how likely an episode is to hold a compared state (one of the critical
+    states the scorer solved the NMPC at) where DMPS's action is unsafe though a safe one exists
+    (``UNSAFE_CLASSES``), with a Clopper-Pearson 95% interval. The episode is the unit: its states are not
+    independent draws.
+    """
     values = [r.divergence for r in valid if r.divergence is not None]
     states = [{"eval_idx": r.idx, **st} for r in valid for st in r.states]
     classes: dict[str, int] = {}
@@ -326,7 +337,7 @@ def divergence_summary(valid: list[EvalRow], top: int = 10) -> dict:
         classes[st["classification"]] = classes.get(st["classification"], 0) + 1
     feasible = [st for st in states if st["safe_mpc"]]
     best = max((r for r in valid if r.divergence is not None), key=lambda r: r.divergence, default=None)
-    return {
+    out = {
         "episodes": len(values),
         "states": len(states),
         "mpc_feasible_states": len(feasible),
@@ -336,6 +347,18 @@ def divergence_summary(valid: list[EvalRow], top: int = 10) -> dict:
         "classification": classes,
         "top_states": sorted(feasible, key=lambda st: -st["dmps_to_mpc"])[:top],
     }
+    if estimates_nominal:
+        scored = [r for r in valid if r.divergence is not None]
+        k = sum(any(st["classification"] in UNSAFE_CLASSES for st in r.states) for r in scored)
+        lo, hi = clopper_pearson(k, len(scored))
+        out["unsafe_correction_probability"] = {
+            "value": k / len(scored) if scored else math.nan,
+            "count": k,
+            "of": len(scored),
+            "ci95": [lo, hi],
+            "eval_idx": [r.idx for r in scored if any(st["classification"] in UNSAFE_CLASSES for st in r.states)],
+        }
+    return out
 
 
 def repeat_summary(summaries: list[dict]) -> dict:

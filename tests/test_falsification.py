@@ -568,6 +568,37 @@ def test_the_divergence_objective_is_maximised_and_read_back(tmp_path, monkeypat
         run_campaign(_config(objective="divergence"), BASE, scripted, CFG, tmp_path / "x")
 
 
+def test_a_uniform_divergence_campaign_estimates_how_often_corrections_are_unsafe(tmp_path):
+    # Canned states: every third scored episode holds an unsafe correction (one class or the other), the rest
+    # only safe states or none the MPC can save, which must not count.
+    seen = []
+
+    def scorer(scens, recs):
+        out = []
+        for _ in recs:
+            n = len(seen)
+            seen.append(n)
+            bad = ("under-corrected", "wrong direction")[n % 2] if n % 3 == 0 else None
+            states = [_state(0.1), _state(0.8, safe_mpc=False, safe_dmps=False, cls="no safe action")]
+            if bad:
+                states.append(_state(0.4, safe_dmps=False, cls=bad))
+            out.append((0.4 if bad else 0.1, states))
+        return out
+
+    summary = run_campaign(
+        _config(budget=9, sampler="uniform", objective="divergence"), BASE, scripted, CFG, tmp_path / "u", scorer=scorer
+    )
+    m = summary["divergence"]["unsafe_correction_probability"]
+    assert (m["count"], m["of"]) == (3, 9) and m["value"] == pytest.approx(1 / 3)
+    assert m["ci95"] == pytest.approx(list(clopper_pearson(3, 9)))
+    with sqlite3.connect(tmp_path / "u" / "campaign.sqlite") as db:
+        flagged = [r[0] for r in db.execute("SELECT idx FROM evals WHERE divergence = 0.4 ORDER BY idx")]
+    assert m["eval_idx"] == flagged
+    # An adaptive sampler estimates nothing.
+    cm = run_campaign(_config(objective="divergence"), BASE, scripted, CFG, tmp_path / "c", scorer=scorer)
+    assert "unsafe_correction_probability" not in cm["divergence"]
+
+
 def test_the_divergence_scorer_takes_the_largest_feasible_state(monkeypatch):
     from dmps_verify import compare
 
