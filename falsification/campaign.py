@@ -349,14 +349,14 @@ def divergence_summary(valid: list[EvalRow], top: int = 10, estimates_nominal: b
     }
     if estimates_nominal:
         scored = [r for r in valid if r.divergence is not None]
-        k = sum(any(st["classification"] in UNSAFE_CLASSES for st in r.states) for r in scored)
-        lo, hi = clopper_pearson(k, len(scored))
+        unsafe = [r.idx for r in scored if any(st["classification"] in UNSAFE_CLASSES for st in r.states)]
+        lo, hi = clopper_pearson(len(unsafe), len(scored))
         out["unsafe_correction_probability"] = {
-            "value": k / len(scored) if scored else math.nan,
-            "count": k,
+            "value": len(unsafe) / len(scored) if scored else math.nan,
+            "count": len(unsafe),
             "of": len(scored),
             "ci95": [lo, hi],
-            "eval_idx": [r.idx for r in scored if any(st["classification"] in UNSAFE_CLASSES for st in r.states)],
+            "eval_idx": unsafe,
         }
     return out
 

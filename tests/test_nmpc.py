@@ -121,7 +121,7 @@ def _between_case(ego_kind, ego_speed, other_kind, other_speed, yaw, seed, bang_
         ego["steer"] = 0.0
     other = dict(kind=other_kind, x=-10.0, y=-1.75, heading=math.pi, speed=0.0)
     scene = scene_from_agents([ego, other], CFG)
-    horizon = NMPCConfig(horizon=8).horizon
+    horizon = 8
     k = np.arange(horizon + 1)
     v_o, hd = other_speed * par[other_kind].speed_max_mps, math.pi + yaw * k
     step = np.cumsum(np.r_[0.0, np.full(horizon, v_o * CFG.dt_s)])
