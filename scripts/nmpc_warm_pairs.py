@@ -1,7 +1,11 @@
 """The warm H = 10 NMPC solves of `dmps-verify bench safety` alone (its states, agents and loop, the first 12 steps),
 for comparing two trees: run it with PYTHONPATH set to each checkout in turn. The swept bound is off where the tree
 has one, so both trees solve the same NLPs. Prints the per-repeat median solve time, IPOPT iterations and the
-problem-building time as JSON, with a digest of the states."""
+problem-building time as JSON, with a digest of the states.
+
+The agent choice and the warm loop repeat those of ``dmps_verify.bench.bench_safety`` on purpose: the script has to run
+under older trees too (705e1c1 in docs/BENCHMARKS.md), so it uses only the API both have, not a helper factored out
+of today's bench."""
 
 import hashlib
 import json
