@@ -82,6 +82,12 @@ def save(directory: str | Path, name: str, state: dict, info: dict) -> Path:
 
 def load(directory: str | Path, name: str) -> tuple[dict, dict]:
     """Reads a checkpoint; returns (state, info). Raises CheckpointError on any defect."""
+    state, info, _ = load_verified(directory, name)
+    return state, info
+
+
+def load_verified(directory: str | Path, name: str) -> tuple[dict, dict, str]:
+    """``load``, with the SHA-256 of the safetensors file as it was checked: (state, info, sha256)."""
     directory = Path(directory)
     st_path, js_path = directory / f"{name}.safetensors", directory / f"{name}.json"
     if not st_path.exists() or not js_path.exists():
@@ -103,4 +109,4 @@ def load(directory: str | Path, name: str) -> tuple[dict, dict]:
         state = unflatten("state", tensors, doc["structure"])
     except KeyError as exc:
         raise CheckpointError(f"{js_path}: structure does not match the tensors (missing {exc})") from None
-    return state, doc["info"]
+    return state, doc["info"], digest

@@ -43,10 +43,10 @@ from controllers.nmpc import (
     solve_multistart,
 )
 from controllers.scene import Scene, replay_prediction, scene_from_state
-from dmps_verify.simulate import on_map_of
 from sim.env import IntersectionEnv
 from sim.scenario import Scenario
 from sim.spaces import denormalize_action
+from sim.state import on_map_of
 
 CLOSE = 0.1
 """Normalised distance to ``a*`` under which a safe DMPS action counts as close."""

@@ -37,16 +37,7 @@ def choose_controller(name: str, checkpoint: str | None) -> ControllerChoice:
     ctl = make_controller(name, cfg, checkpoint)
     if not hasattr(ctl, "args"):
         return ControllerChoice(ctl, cfg, name)
-    from dmps_verify.policies import MODELS_DIR, shipped_seeds
-
-    if checkpoint:
-        folder = Path(checkpoint)
-    elif name == "policy":
-        folder = shipped_seeds("dmps", MODELS_DIR)[0]
-    else:
-        folder = shipped_seeds(name, MODELS_DIR)[0]
-    digest = json.loads((folder / "final.json").read_text())["sha256"]
-    return ControllerChoice(ctl, ctl.cfg, f"{ctl.variant}:{digest}")
+    return ControllerChoice(ctl, ctl.cfg, f"{ctl.variant}:{ctl.sha256}")
 
 
 def build_controller(name: str, checkpoint: str | None) -> tuple:

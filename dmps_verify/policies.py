@@ -34,6 +34,8 @@ class LoadedPolicy:
     cfg: SimConfig
     n_vehicles: int
     """Vehicle slots of the training layout (a call takes its split from the batch it is given)."""
+    sha256: str = ""
+    """SHA-256 of the checkpoint's safetensors file, checked when it was loaded: what names the policy."""
     last_correction: CorrectionResult | None = None
 
     @torch.no_grad()
@@ -98,7 +100,7 @@ class LoadedPolicy:
 
 def load_policy(directory: str | Path, name: str = "final") -> LoadedPolicy:
     """Loads a training checkpoint (raises ``CheckpointError`` on a bad file)."""
-    state, info = checkpoint.load(directory, name)
+    state, info, digest = checkpoint.load_verified(directory, name)
     # Checkpoints from before the encounter features observed the 9 raw object features only, those
     # from before the curriculum were trained in their density throughout, and those from before the
     # object ranking listed the nearest agents now.
@@ -113,7 +115,7 @@ def load_policy(directory: str | Path, name: str = "final") -> LoadedPolicy:
         ) from None
     agents.eval()
     cfg = args.sim_config(spec)
-    return LoadedPolicy(args.variant, args, agents, cfg, info["n_vehicles"])
+    return LoadedPolicy(args.variant, args, agents, cfg, info["n_vehicles"], sha256=digest)
 
 
 def shipped_seeds(variant: str, root: Path = MODELS_DIR) -> list[Path]:

@@ -14,7 +14,7 @@ from sim.config import SimConfig
 from sim.env import IntersectionEnv
 from sim.metrics import AgentOutcomes, merge, outcomes, summarize
 from sim.scenario import DENSITIES, Scenario, generate
-from sim.state import ScenarioBatch, SimState
+from sim.state import ScenarioBatch, SimState, on_map_of
 
 Controller = Callable[[ScenarioBatch, SimState, torch.Tensor], torch.Tensor]
 """Maps (batch, state, observations (B, N, O)) to actions (B, N, 2) in physical units."""
@@ -73,14 +73,6 @@ class Trace:
     def on_map(self) -> np.ndarray:
         """(T, N) ``on_map_of`` this trace's status codes."""
         return on_map_of(self.status)
-
-
-def on_map_of(status: np.ndarray) -> np.ndarray:
-    """(T, N) the agent's footprint is on the map at that pose: active, or at the pose where it
-    just ended (so a collision pose is included in exact re-checks)."""
-    ended = np.isin(status, (2, 3, 4))
-    first_end = ended & ~np.vstack((np.zeros((1, ended.shape[1]), bool), ended[:-1]))
-    return (status == 1) | first_end
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from sim.env import IntersectionEnv
 from sim.geometry import pairwise_signed_distance
 from sim.reward import pair_weights
 from sim.scenario import Scenario
-from sim.state import ACTIVE, COLLIDED, FINISHED, OFFROAD, ScenarioBatch, SimState
+from sim.state import ACTIVE, COLLIDED, ScenarioBatch, SimState, on_map_of
 
 Controller = Callable[[ScenarioBatch, SimState, torch.Tensor], torch.Tensor]
 """Maps (batch, state, observations (B, N, O)) to actions (B, N, 2) in physical units."""
@@ -71,16 +71,6 @@ class EpisodeRecord:
         h.update(np.ascontiguousarray(self.poses).tobytes())
         h.update(np.ascontiguousarray(self.status).tobytes())
         return h.hexdigest()
-
-
-def on_map_of(status: np.ndarray) -> np.ndarray:
-    """(T, N) the slot's footprint is on the map: active, or at the pose where it just ended.
-
-    The rule of ``dmps_verify.simulate.on_map_of``, which this layer may not import (DESIGN.md section 2);
-    tests/test_falsification.py holds the two equal."""
-    ended = np.isin(status, (FINISHED, COLLIDED, OFFROAD))
-    first_end = ended & ~np.vstack((np.zeros((1, ended.shape[1]), bool), ended[:-1]))
-    return (status == ACTIVE) | first_end
 
 
 def acted_of(status: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from sim.config import SimConfig
@@ -19,6 +20,16 @@ from sim.spaces import slot_speed_max
 
 # Agent status codes.
 WAITING, ACTIVE, FINISHED, COLLIDED, OFFROAD, EMPTY = 0, 1, 2, 3, 4, 5
+
+
+def on_map_of(status: np.ndarray) -> np.ndarray:
+    """(T, N) bool from (T, N) recorded status codes: the slot's footprint is on the map at that pose.
+
+    It is while the slot is active, and at the one pose where it ended (finished, collided or off-road), so
+    that an exact re-check sees the collision pose. A waiting, empty or earlier-ended slot is not."""
+    ended = np.isin(status, (FINISHED, COLLIDED, OFFROAD))
+    first_end = ended & ~np.vstack((np.zeros((1, ended.shape[1]), bool), ended[:-1]))
+    return (status == ACTIVE) | first_end
 
 
 def _slice_batch(obj, index):

@@ -3,6 +3,7 @@
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -13,7 +14,7 @@ from sim.geometry import pairwise_signed_distance
 from sim.scenario import AgentSpec, Scenario, generate
 from sim.sensors import lidar_scan
 from sim.spaces import PROPRIO_FEATURES
-from sim.state import ACTIVE, FINISHED, WAITING
+from sim.state import ACTIVE, COLLIDED, EMPTY, FINISHED, OFFROAD, WAITING, on_map_of
 
 D = torch.float64
 
@@ -300,3 +301,28 @@ def test_clock_feature_and_timeout_penalty():
     charged = r_clock.terms["timeout"] != 0
     assert charged.tolist() == [[True, False]] and torch.equal(charged, r_clock.acted)
     torch.testing.assert_close(r_clock.reward - r_plain.reward, -3.0 * r_clock.acted.to(D))
+
+
+def test_a_footprint_is_on_the_map_while_active_and_at_the_one_pose_it_ended():
+    w, a, f, c, o, e = WAITING, ACTIVE, FINISHED, COLLIDED, OFFROAD, EMPTY
+    status = np.array(
+        [  # poses down, slots across
+            [w, a, e, w, f],
+            [a, c, e, w, f],
+            [a, c, e, a, f],
+            [f, c, e, o, f],
+            [f, c, e, o, f],
+        ],
+        dtype=np.int8,
+    )
+    expected = np.array(
+        [
+            [0, 1, 0, 0, 1],
+            [1, 1, 0, 0, 0],
+            [1, 0, 0, 1, 0],
+            [1, 0, 0, 1, 0],
+            [0, 0, 0, 0, 0],
+        ],
+        dtype=bool,
+    )
+    np.testing.assert_array_equal(on_map_of(status), expected)

@@ -18,19 +18,18 @@ from dmps_verify.cli import main
 from dmps_verify.compare import pick_states
 from dmps_verify.falsify import campaign_fingerprint, divergence_scorer, divergence_stage
 from dmps_verify.policies import default_policy
-from dmps_verify.simulate import on_map_of as simulate_on_map_of
 from dmps_verify.simulate import run_episodes
 from falsification.backends import chunks
 from falsification.campaign import CampaignConfig, clopper_pearson, repeat_summary, run_campaign
 from falsification.confirm import confirm
-from falsification.rollout import EpisodeRecord, on_map_of, rollout
+from falsification.rollout import EpisodeRecord, rollout
 from falsification.samplers import SAMPLERS, make_sampler
 from falsification.space import HEADWAY_MARGIN_M, SpawnSpace
 from falsification.store import CampaignError, CampaignStore
 from sim.config import RobotParams, SimConfig
 from sim.map import arterial_map
 from sim.scenario import AgentSpec, Scenario, generate
-from sim.state import ACTIVE, COLLIDED, FINISHED, WAITING
+from sim.state import ACTIVE, COLLIDED, WAITING
 
 CFG = SimConfig()
 
@@ -141,12 +140,6 @@ def test_clopper_pearson_golden_values():
 
 
 # ---- rollouts and robustness ---------------------------------------------------------------------
-
-
-def test_on_map_rule_is_the_episode_runners():
-    rng = np.random.default_rng(0)
-    status = rng.choice([WAITING, ACTIVE, FINISHED, COLLIDED, 4, 5], size=(40, 7)).astype(np.int8)
-    np.testing.assert_array_equal(on_map_of(status), simulate_on_map_of(status))
 
 
 def test_robustness_is_the_simulators_and_traces_do_not_depend_on_the_batch():

@@ -89,6 +89,29 @@ def test_truncated_or_tampered_checkpoint_is_refused(tmp_path):
         checkpoint.load(tmp_path, "missing")
 
 
+def test_the_verified_digest_is_the_recorded_one_and_names_a_campaigns_controller(tmp_path):
+    import hashlib
+
+    from dmps_verify.falsify import choose_controller
+    from dmps_verify.policies import MODELS_DIR, shipped_seeds
+
+    checkpoint.save(tmp_path, "c", {"w": torch.ones(3)}, {})
+    _, _, digest = checkpoint.load_verified(tmp_path, "c")
+    assert digest == hashlib.sha256((tmp_path / "c.safetensors").read_bytes()).hexdigest()
+    assert digest == json.loads((tmp_path / "c.json").read_text())["sha256"]
+    for name, folder in (
+        ("dmps", shipped_seeds("dmps", MODELS_DIR)[0]),
+        ("policy", shipped_seeds("rs", MODELS_DIR)[1]),
+    ):
+        recorded = json.loads((folder / "final.json").read_text())["sha256"]
+        choice = choose_controller(name, str(folder) if name == "policy" else None)
+        assert (
+            choice.identity
+            == f"{json.loads((folder / 'final.json').read_text())['info']['args']['variant']}:{recorded}"
+        )
+    assert choose_controller("scripted", None).identity == "scripted"
+
+
 def test_bad_variant_exits_2(tmp_path):
     assert main(["train", "--variant", "bogus", "--out", str(tmp_path)]) == 2
 
