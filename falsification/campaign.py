@@ -265,7 +265,13 @@ def run_campaign(
     summary["resumed_rows"] = resumed
     summary["backend"] = backend.describe()
     summary["elapsed_s"] = time.perf_counter() - t0
-    summary["threads"] = {"torch": torch.get_num_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")}
+    # This process's threads (the scorer's, and the episodes' on the local backend) and the episodes' own, which
+    # differ on Ray actors.
+    summary["threads"] = {
+        "torch": torch.get_num_threads(),
+        "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
+        "episodes": backend.threads,
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -518,6 +518,7 @@ def test_a_campaign_on_ray_equals_the_local_one_and_replays_its_chunks(tmp_path,
     assert ray_rows == local
     summary = json.loads((tmp_path / "ray" / "summary.json").read_text())
     assert summary["backend"] == {"backend": "ray", "workers": 2, "threads": 1, "address": None}
+    assert summary["threads"]["episodes"] == 1 == summary["versions"]["torch_threads"]
     files = sorted((tmp_path / "ray" / "counterexamples").glob("ce_*.json"))
     assert files
     notes = json.loads(files[0].read_text())["notes"]["falsification"]
