@@ -129,7 +129,13 @@ def cmd_bench(args) -> int:
         from dmps_verify.falsify import bench_falsify
 
         say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
-        res = bench_falsify(episodes=args.falsify_episodes, repeats=args.repeats, progress=say)
+        try:
+            res = bench_falsify(
+                episodes=args.falsify_episodes, repeats=args.repeats, progress=say, ray_workers=args.ray_workers
+            )
+        except RuntimeError as exc:  # Ray missing, or its workers on another torch
+            err_console.print(f"error: {exc}", highlight=False, soft_wrap=True)
+            return 2
         if args.json:
             print(json.dumps(res))
             return 0
@@ -139,6 +145,12 @@ def cmd_bench(args) -> int:
             f"{res['confirm_s_per_episode']:.3f} s an episode ({100 * res['confirm_share']:.0f}%); "
             f"{res['episodes_per_s']:.2f} episodes/s"
         )
+        if "ray" in res:
+            r = res["ray"]
+            console.print(
+                f"  on {r['workers']} Ray actors x {r['threads']} thread(s): {r['s_per_episode']:.3f} s an episode "
+                f"({r['episodes_per_s']:.2f} episodes/s), {r['speedup']:.2f}x the local backend (median of repeats)"
+            )
         return 0
     from dmps_verify.bench import bench_sim
 
@@ -895,6 +907,12 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="benchmarks (sim, dmps, safety, train, falsify)")
     s.add_argument("target", choices=("sim", "dmps", "safety", "train", "falsify"))
     s.add_argument("--falsify-episodes", type=int, default=32, help="bench falsify: dense episodes a repeat")
+    s.add_argument(
+        "--ray-workers",
+        type=int,
+        default=0,
+        help="bench falsify: also time the same episodes on N Ray actors (pip install .[ray]), against the local run",
+    )
     s.add_argument("--variants", default="all", help="bench train: comma-separated variants, or all")
     s.add_argument("--iterations", type=int, default=4, help="bench train: timed iterations per density")
     s.add_argument(
@@ -948,6 +966,8 @@ def _check_args(args) -> None:
             raise ScenarioError(f"--{name.replace('_', '-')}", f"must be >= 1, got {v}")
     if getattr(args, "divergence_episodes", 0) < 0:
         raise ScenarioError("--divergence-episodes", f"must be >= 0, got {args.divergence_episodes}")
+    if getattr(args, "ray_workers", 0) < 0:
+        raise ScenarioError("--ray-workers", f"must be >= 0, got {args.ray_workers}")
     if getattr(args, "warmup", None) is not None and args.warmup < 0:
         raise ScenarioError("--warmup", f"must be >= 0, got {args.warmup}")
 

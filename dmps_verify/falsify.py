@@ -248,11 +248,18 @@ def export_rows(rows: list[EvalRow], path: str | Path) -> Path:
     return path
 
 
-def bench_falsify(episodes: int = 32, repeats: int = 3, base_seed: int = 0, progress=None) -> dict:
+def bench_falsify(
+    episodes: int = 32, repeats: int = 3, base_seed: int = 0, progress=None, ray_workers: int = 0
+) -> dict:
     """Per-episode cost of the two parts of a campaign generation, against the shipped DMPS-MAPPO: the batched
     rollout (simulator, policy, robustness) of ``episodes`` dense episodes at the first uniform points of the
     campaign's search space, and FCL's confirmation of each. Medians over ``repeats`` timed repeats, after
-    one untimed warm-up repeat."""
+    one untimed warm-up repeat.
+
+    With ``ray_workers`` > 0 each repeat also evaluates the same episodes on that many Ray actors
+    (``falsification.backends.RayBackend``, this process's torch threads shared out among them, at least one
+    each), right after the local pass, so that ``ray.speedup`` (the median over repeats of the local seconds
+    over Ray's) compares the two under the same load."""
     import statistics
     import time
 
@@ -268,21 +275,49 @@ def bench_falsify(episodes: int = 32, repeats: int = 3, base_seed: int = 0, prog
     while len(scenarios) < episodes:
         scenarios += [s for s in (space.scenario(u) for u in sampler.ask(episodes)) if s is not None]
     scenarios = scenarios[:episodes]
+    ray_backend = None
+    if ray_workers > 0:
+        threads = max(1, torch.get_num_threads() // ray_workers)
+        ray_backend = make_backend("ray", choice, "policy", None, base, workers=ray_workers, threads=threads)
     times: dict[str, list[float]] = {"rollout_s_per_episode": [], "confirm_s_per_episode": []}
-    for rep in range(repeats + 1):
-        t0 = time.perf_counter()
-        recs = rollout(scenarios, choice.controller, choice.cfg, len(base.vehicles), len(base.robots))
-        t1 = time.perf_counter()
-        for rec in recs:
-            confirm(rec)
-        t2 = time.perf_counter()
-        if rep:  # the first repeat warms up
-            times["rollout_s_per_episode"].append((t1 - t0) / episodes)
-            times["confirm_s_per_episode"].append((t2 - t1) / episodes)
-        if progress:
-            progress(f"repeat {rep}/{repeats}: rollout {t1 - t0:.1f} s, confirm {t2 - t1:.1f} s")
-    out = {k: statistics.median(v) for k, v in times.items()}
+    if ray_backend is not None:
+        times["ray_s_per_episode"] = []
+    try:
+        for rep in range(repeats + 1):
+            t0 = time.perf_counter()
+            recs = rollout(scenarios, choice.controller, choice.cfg, len(base.vehicles), len(base.robots))
+            t1 = time.perf_counter()
+            for rec in recs:
+                confirm(rec)
+            t2 = time.perf_counter()
+            msg = f"repeat {rep}/{repeats}: rollout {t1 - t0:.1f} s, confirm {t2 - t1:.1f} s"
+            if ray_backend is not None:
+                got = ray_backend.evaluate(scenarios)
+                t3 = time.perf_counter()
+                if len(got) != episodes:
+                    raise RuntimeError(f"the Ray backend returned {len(got)} of {episodes} episodes")
+                msg += f", Ray {t3 - t2:.1f} s"
+            if rep:  # the first repeat warms up (and starts the actors' controllers)
+                times["rollout_s_per_episode"].append((t1 - t0) / episodes)
+                times["confirm_s_per_episode"].append((t2 - t1) / episodes)
+                if ray_backend is not None:
+                    times["ray_s_per_episode"].append((t3 - t2) / episodes)
+            if progress:
+                progress(msg)
+    finally:
+        if ray_backend is not None:
+            ray_backend.close()
+    out = {k: statistics.median(v) for k, v in times.items() if k != "ray_s_per_episode"}
     out["episodes_per_s"] = 1.0 / (out["rollout_s_per_episode"] + out["confirm_s_per_episode"])
     out["confirm_share"] = out["confirm_s_per_episode"] / (out["rollout_s_per_episode"] + out["confirm_s_per_episode"])
     out.update({"episodes": episodes, "repeats": repeats, "torch_threads": torch.get_num_threads(), "samples": times})
+    if ray_backend is not None:
+        local = [r + c for r, c in zip(times["rollout_s_per_episode"], times["confirm_s_per_episode"], strict=True)]
+        ray_s = statistics.median(times["ray_s_per_episode"])
+        out["ray"] = {
+            **ray_backend.describe(),
+            "s_per_episode": ray_s,
+            "episodes_per_s": 1.0 / ray_s,
+            "speedup": statistics.median(lo / ra for lo, ra in zip(local, times["ray_s_per_episode"], strict=True)),
+        }
     return out

@@ -667,3 +667,18 @@ def test_bench_falsify_reports_both_parts(capsys):
     parts = res["rollout_s_per_episode"] + res["confirm_s_per_episode"]
     assert res["rollout_s_per_episode"] > 0 and res["confirm_s_per_episode"] > 0
     assert res["episodes_per_s"] == pytest.approx(1.0 / parts) and 0 < res["confirm_share"] < 1
+    assert "ray" not in res
+
+
+def test_bench_falsify_times_the_same_episodes_on_ray_beside_the_local_run(capsys):
+    pytest.importorskip("ray")
+    assert main(["bench", "falsify", "--ray-workers", "-1"]) == 2
+    args = ["bench", "falsify", "--falsify-episodes", "2", "--repeats", "2", "--ray-workers", "2", "--json"]
+    assert main(args) == 0
+    res = json.loads(capsys.readouterr().out)
+    ray_res, samples = res["ray"], res["samples"]
+    assert ray_res["backend"] == "ray" and ray_res["workers"] == 2 and ray_res["threads"] >= 1
+    assert len(samples["ray_s_per_episode"]) == 2 and ray_res["s_per_episode"] > 0
+    local = [r + c for r, c in zip(samples["rollout_s_per_episode"], samples["confirm_s_per_episode"], strict=True)]
+    ratios = sorted(lo / ra for lo, ra in zip(local, samples["ray_s_per_episode"], strict=True))
+    assert ray_res["speedup"] == pytest.approx(0.5 * (ratios[0] + ratios[1]))
