@@ -28,10 +28,9 @@ import torch
 
 from sim.config import SimConfig
 from sim.env import IntersectionEnv
-from sim.geometry import pairwise_signed_distance
 from sim.reward import pair_weights
 from sim.scenario import Scenario
-from sim.state import ACTIVE, COLLIDED, ScenarioBatch, SimState, on_map_of
+from sim.state import COLLIDED, ScenarioBatch, SimState, on_map_of
 
 Controller = Callable[[ScenarioBatch, SimState, torch.Tensor], torch.Tensor]
 """Maps (batch, state, observations (B, N, O)) to actions (B, N, 2) in physical units."""
@@ -73,11 +72,6 @@ class EpisodeRecord:
         return h.hexdigest()
 
 
-def acted_of(status: np.ndarray) -> np.ndarray:
-    """(T, N) the slot acted in the step that produced pose t (active at pose t - 1; never at pose 0)."""
-    return np.vstack((np.zeros((1, status.shape[1]), bool), status[:-1] == ACTIVE))
-
-
 def slot_agents(scen: Scenario, n_vehicles: int, n_robots: int) -> np.ndarray:
     """(N,) scenario agent index of each slot, as ``sim.state.build_batch`` lays agents out."""
     out = np.full(n_vehicles + n_robots, -1, dtype=np.int64)
@@ -88,19 +82,17 @@ def slot_agents(scen: Scenario, n_vehicles: int, n_robots: int) -> np.ndarray:
     return out
 
 
-def _robustness(
-    poses: torch.Tensor, acted: torch.Tensor, half: torch.Tensor, is_vehicle: torch.Tensor, cfg: SimConfig
-) -> tuple[float, float, float]:
-    """(plain, vehicle-robot, weighted) minima over the pairs that acted, of one trace."""
-    sd = pairwise_signed_distance(poses[..., :2], poses[..., 2], half.expand(*poses.shape[:-1], 2))  # (T, N, N)
-    both = acted[:, :, None] & acted[:, None, :]
-    _, d_safe = pair_weights(is_vehicle, cfg.reward, sd.dtype)
+def _pair_minima(info, is_vehicle: torch.Tensor, d_safe: torch.Tensor) -> torch.Tensor:
+    """(B, 3) this step's (plain, vehicle-robot, weighted) minimum over the pairs that both acted, from the
+    distances the simulator's step took its events from (+inf where no such pair)."""
+    sd = info.pair_distance_m
+    both = info.acted[:, :, None] & info.acted[:, None, :]
     vr = is_vehicle[:, None] != is_vehicle[None, :]
     inf = torch.tensor(math.inf, dtype=sd.dtype)
-    plain = torch.where(both, sd, inf).amin()
-    vr_min = torch.where(both & vr, sd, inf).amin()
-    weighted = torch.where(both, sd / d_safe, inf).amin()
-    return float(plain), float(vr_min), float(weighted)
+    plain = torch.where(both, sd, inf).flatten(1).amin(-1)
+    vr_min = torch.where(both & vr, sd, inf).flatten(1).amin(-1)
+    weighted = torch.where(both, sd / d_safe, inf).flatten(1).amin(-1)
+    return torch.stack((plain, vr_min, weighted), -1)
 
 
 def rollout(
@@ -123,9 +115,13 @@ def rollout(
 
     snap()
     ends = [env.done().clone()]
+    _, d_safe = pair_weights(env.is_vehicle, cfg.reward, dtype)
+    minima = torch.full((len(scenarios), 3), math.inf, dtype=dtype)  # robustness over the pairs that acted
     with torch.no_grad():
         while not bool(ends[-1].all()):
-            obs = env.step(controller(env.batch, env.state, obs)).obs
+            res = env.step(controller(env.batch, env.state, obs))
+            obs = res.obs
+            minima = torch.minimum(minima, _pair_minima(res.info, env.is_vehicle, d_safe))
             snap()
             ends.append(env.done().clone())
     p = torch.stack(poses, 1)  # (B, T, N, 3)
@@ -137,7 +133,7 @@ def rollout(
     records = []
     for k, scen in enumerate(scenarios):
         pk, sk = p[k, : int(length[k])], s[k, : int(length[k])].numpy()
-        plain, vr, weighted = _robustness(pk, torch.from_numpy(acted_of(sk)), half, iv, cfg)
+        plain, vr, weighted = (float(m) for m in minima[k])
         records.append(
             EpisodeRecord(
                 poses=pk.numpy(),

@@ -52,6 +52,9 @@ class StepInfo:
     safety_cost: torch.Tensor
     """(B, N) ground-truth separation cost after the step (``sim.safety``), 0 for agents that
     did not act."""
+    pair_distance_m: torch.Tensor
+    """(B, N, N) signed distance between every two footprints after the step, the one the events and
+    ``min_pair_distance_m`` were taken from; only pairs that both acted mean anything."""
 
     @property
     def total_reward(self) -> torch.Tensor:
@@ -272,5 +275,6 @@ class Stepper:
             done=self.done(new),
             clipped=n_clipped,
             safety_cost=self._safety_cost(sd, both, pos, heading, speed_new),
+            pair_distance_m=sd,
         )
         return new, info

@@ -8,6 +8,7 @@ import sqlite3
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -27,7 +28,9 @@ from falsification.samplers import SAMPLERS, make_sampler
 from falsification.space import HEADWAY_MARGIN_M, SpawnSpace
 from falsification.store import CampaignError, CampaignStore
 from sim.config import RobotParams, SimConfig
+from sim.geometry import pairwise_signed_distance
 from sim.map import arterial_map
+from sim.reward import pair_weights
 from sim.scenario import AgentSpec, Scenario, generate
 from sim.state import ACTIVE, COLLIDED, WAITING
 
@@ -159,6 +162,26 @@ def test_robustness_is_the_simulators_and_traces_do_not_depend_on_the_batch():
     for r in recs:
         assert len(r.poses) == CFG.max_steps + 1 or np.isin(r.status[-2], (WAITING, ACTIVE)).any()
         assert len(r.poses) == CFG.max_steps + 1 or not np.isin(r.status[-1], (WAITING, ACTIVE)).any()
+
+
+def test_the_three_robustness_minima_are_those_of_the_recorded_trace():
+    # Recomputed from the trace alone: the poses, and who acted in the step that produced each pose (active
+    # at the pose before), over every pair that both acted; the rollout takes them from the step's distances.
+    policy = default_policy()
+    recs = rollout([generate("dense", k) for k in range(3)], policy, policy.cfg, 10, 15)
+    _, d_safe = pair_weights(torch.from_numpy(recs[0].is_vehicle), policy.cfg.reward, torch.float32)
+    for r in recs:
+        poses = torch.from_numpy(r.poses)
+        half = torch.from_numpy(r.half).expand(*poses.shape[:-1], 2)
+        sd = pairwise_signed_distance(poses[..., :2], poses[..., 2], half)
+        acted = torch.from_numpy(np.vstack((np.zeros((1, r.status.shape[1]), bool), r.status[:-1] == ACTIVE)))
+        both = acted[:, :, None] & acted[:, None, :]
+        vr = torch.from_numpy(r.is_vehicle[:, None] != r.is_vehicle[None, :])
+        inf = torch.tensor(math.inf)
+        assert r.robustness_m == float(torch.where(both, sd, inf).amin())
+        assert r.vr_robustness_m == float(torch.where(both & vr, sd, inf).amin())
+        assert r.weighted == float(torch.where(both, sd / d_safe, inf).amin())
+    assert any(r.vr_robustness_m > r.robustness_m for r in recs) and all(math.isfinite(r.weighted) for r in recs)
 
 
 # ---- FCL confirmation ----------------------------------------------------------------------------
