@@ -248,6 +248,20 @@ def export_rows(rows: list[EvalRow], path: str | Path) -> Path:
     return path
 
 
+def bench_scenarios(base: Scenario, cfg: SimConfig, episodes: int) -> list[Scenario]:
+    """The first ``episodes`` valid points of a uniform campaign (sampler seed 0) over ``base``'s spawn times, as
+    scenarios: the episodes ``bench falsify`` times."""
+    from falsification.samplers import UniformSampler
+    from falsification.space import SpawnSpace
+
+    space = SpawnSpace(base, vehicle=cfg.vehicle, robot=cfg.robot)
+    sampler = UniformSampler(space.dim, 0)
+    scenarios: list[Scenario] = []
+    while len(scenarios) < episodes:
+        scenarios += [s for s in (space.scenario(u) for u in sampler.ask(episodes)) if s is not None]
+    return scenarios[:episodes]
+
+
 def bench_falsify(
     episodes: int = 32, repeats: int = 3, base_seed: int = 0, progress=None, ray_workers: int = 0
 ) -> dict:
@@ -264,17 +278,10 @@ def bench_falsify(
     import time
 
     from falsification.rollout import rollout
-    from falsification.samplers import UniformSampler
-    from falsification.space import SpawnSpace
 
     choice = choose_controller("policy", None)
     base = generate("dense", base_seed)
-    space = SpawnSpace(base, vehicle=choice.cfg.vehicle, robot=choice.cfg.robot)
-    sampler = UniformSampler(space.dim, 0)
-    scenarios: list[Scenario] = []
-    while len(scenarios) < episodes:
-        scenarios += [s for s in (space.scenario(u) for u in sampler.ask(episodes)) if s is not None]
-    scenarios = scenarios[:episodes]
+    scenarios = bench_scenarios(base, choice.cfg, episodes)
     ray_backend = None
     if ray_workers > 0:
         threads = max(1, torch.get_num_threads() // ray_workers)

@@ -82,17 +82,15 @@ def slot_agents(scen: Scenario, n_vehicles: int, n_robots: int) -> np.ndarray:
     return out
 
 
-def _pair_minima(info, is_vehicle: torch.Tensor, d_safe: torch.Tensor) -> torch.Tensor:
+def _pair_minima(info, vr: torch.Tensor, d_safe: torch.Tensor) -> torch.Tensor:
     """(B, 3) this step's (plain, vehicle-robot, weighted) minimum over the pairs that both acted, from the
-    distances the simulator's step took its events from (+inf where no such pair)."""
+    distances the simulator's step took its events from (+inf where no such pair); ``vr``: (N, N) the
+    vehicle-robot pairs."""
     sd = info.pair_distance_m
     both = info.acted[:, :, None] & info.acted[:, None, :]
-    vr = is_vehicle[:, None] != is_vehicle[None, :]
-    inf = torch.tensor(math.inf, dtype=sd.dtype)
-    plain = torch.where(both, sd, inf).flatten(1).amin(-1)
-    vr_min = torch.where(both & vr, sd, inf).flatten(1).amin(-1)
-    weighted = torch.where(both, sd / d_safe, inf).flatten(1).amin(-1)
-    return torch.stack((plain, vr_min, weighted), -1)
+    vr_min = torch.where(both & vr, sd, math.inf).flatten(1).amin(-1)
+    weighted = torch.where(both, sd / d_safe, math.inf).flatten(1).amin(-1)
+    return torch.stack((info.min_pair_distance_m, vr_min, weighted), -1)
 
 
 def rollout(
@@ -116,12 +114,13 @@ def rollout(
     snap()
     ends = [env.done().clone()]
     _, d_safe = pair_weights(env.is_vehicle, cfg.reward, dtype)
+    vr = env.is_vehicle[:, None] != env.is_vehicle[None, :]
     minima = torch.full((len(scenarios), 3), math.inf, dtype=dtype)  # robustness over the pairs that acted
     with torch.no_grad():
         while not bool(ends[-1].all()):
             res = env.step(controller(env.batch, env.state, obs))
             obs = res.obs
-            minima = torch.minimum(minima, _pair_minima(res.info, env.is_vehicle, d_safe))
+            minima = torch.minimum(minima, _pair_minima(res.info, vr, d_safe))
             snap()
             ends.append(env.done().clone())
     p = torch.stack(poses, 1)  # (B, T, N, 3)

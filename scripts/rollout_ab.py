@@ -17,9 +17,7 @@ import time
 import torch
 
 import falsification.rollout as new
-from dmps_verify.falsify import choose_controller
-from falsification.samplers import UniformSampler
-from falsification.space import SpawnSpace
+from dmps_verify.falsify import bench_scenarios, choose_controller
 from sim.scenario import generate
 
 
@@ -33,11 +31,7 @@ def main() -> None:
     spec.loader.exec_module(old)
     choice = choose_controller("policy", None)
     base = generate("dense", 0)
-    space = SpawnSpace(base, vehicle=choice.cfg.vehicle, robot=choice.cfg.robot)
-    sampler, scenarios = UniformSampler(space.dim, 0), []
-    while len(scenarios) < 16:
-        scenarios += [s for s in (space.scenario(u) for u in sampler.ask(16)) if s is not None]
-    args = (scenarios[:16], choice.controller, choice.cfg, len(base.vehicles), len(base.robots))
+    args = (bench_scenarios(base, choice.cfg, 16), choice.controller, choice.cfg, len(base.vehicles), len(base.robots))
     for a, b in zip(old.rollout(*args), new.rollout(*args), strict=True):  # also the warm-up
         same = (a.robustness_m, a.vr_robustness_m, a.weighted) == (b.robustness_m, b.vr_robustness_m, b.weighted)
         if a.trace_sha256() != b.trace_sha256() or not same:
