@@ -571,6 +571,9 @@ def falsify_table(summary: dict, sampler: str) -> Table:
             )
         med = div["median_episode_divergence"]
         table.add_row("median episode divergence", "n/a" if med is None else f"{med:.4f}")
+        if "trace_identical" in div:
+            m = div["trace_identical"]
+            table.add_row("states found on the campaign's own trace", f"{m['episodes']}/{m['of']} episodes")
         if "unsafe_correction_probability" in div:
             m = div["unsafe_correction_probability"]
             lo, hi = m["ci95"]

@@ -43,6 +43,7 @@ from controllers.nmpc import (
     solve_multistart,
 )
 from controllers.scene import Scene, replay_prediction, scene_from_state
+from falsification.rollout import trace_digest
 from sim.env import IntersectionEnv
 from sim.scenario import Scenario
 from sim.spaces import denormalize_action
@@ -70,6 +71,11 @@ class Recording:
     cfg: object
     status: np.ndarray | None = None
     """(T, N) status codes (``sim.state``)."""
+
+    def trace_sha256(self) -> str:
+        """The digest ``falsification.rollout.EpisodeRecord.trace_sha256`` gives the same episode's trace: equal
+        digests mean the states compared here are those of the campaign's rollout, bit for bit."""
+        return trace_digest(self.poses, self.status)
 
 
 def record_episode(scenario: Scenario, policy) -> Recording:
@@ -315,8 +321,9 @@ def pick_states(crit: list, pre: list, quota: int) -> list:
 
 def sweep(scenarios: list, labels: list[int], policy, max_states: int, progress=None) -> tuple[list[dict], list[dict]]:
     """The sweep rows over the critical states of each scenario's episode (``max_states`` in all, an
-    equal quota per episode), and per episode the counts of states found. ``labels`` name the episodes
-    in the rows; ``progress`` is called with the number of rows so far."""
+    equal quota per episode), and per episode the counts of states found and the digest of the trace they
+    were found on (``Recording.trace_sha256``). ``labels`` name the episodes in the rows; ``progress`` is called
+    with the number of rows so far."""
     rows, found = [], []
     quota = max(1, -(-max_states // max(len(scenarios), 1)))
     for label, scen in zip(labels, scenarios, strict=True):
@@ -331,7 +338,7 @@ def sweep(scenarios: list, labels: list[int], policy, max_states: int, progress=
             rows.append(sweep_row(label, compare_state(rec, policy, t, i), source))
             if progress:
                 progress(len(rows))
-        found.append({"critical": len(crit), "pre_collision": len(pre)})
+        found.append({"critical": len(crit), "pre_collision": len(pre), "trace_sha256": rec.trace_sha256()})
     return rows, found
 
 
@@ -355,7 +362,10 @@ SWEEP_FIELDS = (
     "mpc_spread",
     "mpc_solve_ms",
     "cbf_status",
+    "trace_identical",
 )
+"""The sweep table's columns. ``trace_identical`` is filled in a divergence campaign only
+(``dmps_verify.falsify.divergence_scorer``)."""
 
 
 def sweep_row(episode: int, r: dict, source: str = "critical") -> dict:

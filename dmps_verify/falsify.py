@@ -197,7 +197,7 @@ def divergence_stage(
     summary.update(
         {
             "episodes": [
-                {"eval_idx": r.idx, "weighted": r.weighted, "verdict": r.verdict, **f}
+                {"eval_idx": r.idx, "weighted": r.weighted, "verdict": r.verdict, **_identical(f, r.trace_sha256)}
                 for r, f in zip(ranked, found, strict=True)
             ],
             "farthest": [
@@ -210,22 +210,36 @@ def divergence_stage(
     return summary
 
 
+def _identical(found: dict, campaign_sha256: str | None) -> dict:
+    """An episode's counts from ``compare.sweep`` with its trace digest replaced by whether it equals the
+    campaign's (None where the campaign stored none)."""
+    out = {k: v for k, v in found.items() if k != "trace_sha256"}
+    out["trace_identical"] = None if campaign_sha256 is None else found["trace_sha256"] == campaign_sha256
+    return out
+
+
 def divergence_scorer(policy, states_per_episode: int, progress: Callable[[int], None] | None = None):
     """The divergence objective of a campaign (``falsification.campaign.Scorer``), two-stage as DESIGN.md
     section 9 says: each episode is recorded again under ``policy`` (its observations and nominal actions),
     its critical and pre-collision states found (``dmps_verify.compare``), and the NMPC solved at
     ``states_per_episode`` of them only. An episode scores the largest ||a_d - a*|| over its states where the
-    MPC finds a safe action, 0 when it has none; ``progress`` gets the states compared so far."""
+    MPC finds a safe action, 0 when it has none; ``progress`` gets the states compared so far.
+
+    The episode is recorded alone (a batch of one), while the campaign simulated it in a batch, whose matrix
+    products may round differently in the last bits. Each state therefore carries ``trace_identical``: whether
+    the recorded trace equals the campaign's one, bit for bit (``EpisodeRecord.trace_sha256``)."""
     from dmps_verify import compare as cmp
 
     done = [0]
 
     def score(scenarios: list[Scenario], records: list) -> list[tuple[float, list[dict]]]:
         out = []
-        for scen in scenarios:
-            rows, _ = cmp.sweep([scen], [0], policy, states_per_episode)
+        for scen, record in zip(scenarios, records, strict=True):
+            rows, found = cmp.sweep([scen], [0], policy, states_per_episode)
+            same = _identical(found[0], record.trace_sha256())["trace_identical"]
             for r in rows:
                 r.pop("episode")
+                r["trace_identical"] = same
             done[0] += len(rows)
             if progress:
                 progress(done[0])

@@ -329,6 +329,8 @@ UNSAFE_CLASSES = ("under-corrected", "wrong direction")
 def divergence_summary(valid: list[EvalRow], top: int = 10, estimates_nominal: bool = False) -> dict:
     """The divergence objective's figures: per-episode values, the classes of all compared states, and the
     ``top`` states where DMPS's corrected action lies farthest from the MPC-optimal safe action.
+    ``trace_identical`` counts the episodes with compared states whose states were found on a trace identical,
+    bit for bit, to the one the campaign simulated (the scorer records each episode again, alone).
 
     With ``estimates_nominal`` (a non-adaptive sampler), ``unsafe_correction_probability`` estimates, under the
     nominal spawn-time distribution, how likely an episode is to hold a compared state (one of the critical
@@ -353,6 +355,12 @@ def divergence_summary(valid: list[EvalRow], top: int = 10, estimates_nominal: b
         "classification": classes,
         "top_states": sorted(feasible, key=lambda st: -st["dmps_to_mpc"])[:top],
     }
+    marked = [r for r in valid if r.states and all("trace_identical" in st for st in r.states)]
+    if marked:  # campaigns before the mark have none
+        out["trace_identical"] = {
+            "episodes": sum(all(st["trace_identical"] for st in r.states) for r in marked),
+            "of": len(marked),
+        }
     if estimates_nominal:
         scored = [r for r in valid if r.divergence is not None]
         unsafe = [r.idx for r in scored if any(st["classification"] in UNSAFE_CLASSES for st in r.states)]

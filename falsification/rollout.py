@@ -66,10 +66,15 @@ class EpisodeRecord:
 
     def trace_sha256(self) -> str:
         """Digest of the poses and status codes, bit for bit: equal digests mean identical traces."""
-        h = hashlib.sha256()
-        h.update(np.ascontiguousarray(self.poses).tobytes())
-        h.update(np.ascontiguousarray(self.status).tobytes())
-        return h.hexdigest()
+        return trace_digest(self.poses, self.status)
+
+
+def trace_digest(poses: np.ndarray, status: np.ndarray) -> str:
+    """SHA-256 of a trace's poses (T, N, 3) and status codes (T, N), bit for bit."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(poses).tobytes())
+    h.update(np.ascontiguousarray(status).tobytes())
+    return h.hexdigest()
 
 
 def slot_agents(scen: Scenario, n_vehicles: int, n_robots: int) -> np.ndarray:

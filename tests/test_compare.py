@@ -96,3 +96,16 @@ def test_critical_states_holds_every_strongly_corrected_active_agent_and_only_ac
         for i in np.nonzero(scene.active & (moved > 0.05))[0]:
             assert (t, int(i)) in picked
     assert len(cmp.critical_states(rec, policy, correction_min=10.0)) <= len(crit)
+
+
+def test_a_recorded_episode_has_the_trace_of_the_campaign_rollout_at_a_batch_of_one():
+    # The divergence scorer marks its states by comparing these two digests, so they must agree where the
+    # two simulations are the same one.
+    from falsification.rollout import rollout
+
+    pol = default_policy()
+    scen = generate("light", 5)
+    rec = cmp.record_episode(scen, pol)
+    alone = rollout([scen], pol, pol.cfg, len(scen.vehicles), len(scen.robots))[0]
+    assert rec.trace_sha256() == alone.trace_sha256()
+    np.testing.assert_array_equal(rec.status, alone.status)

@@ -599,6 +599,8 @@ def test_a_uniform_divergence_campaign_estimates_how_often_corrections_are_unsaf
             states = [_state(0.1), _state(0.8, safe_mpc=False, safe_dmps=False, cls="no safe action")]
             if bad:
                 states.append(_state(0.4, safe_dmps=False, cls=bad))
+            for s in states:  # the scorer's mark: episodes 1 and 4 were found on a different trace
+                s["trace_identical"] = n not in (1, 4)
             out.append((0.4 if bad else 0.1, states))
         return out
 
@@ -611,6 +613,7 @@ def test_a_uniform_divergence_campaign_estimates_how_often_corrections_are_unsaf
     with sqlite3.connect(tmp_path / "u" / "campaign.sqlite") as db:
         flagged = [r[0] for r in db.execute("SELECT idx FROM evals WHERE divergence = 0.4 ORDER BY idx")]
     assert m["eval_idx"] == flagged
+    assert summary["divergence"]["trace_identical"] == {"episodes": 7, "of": 9}
     # An adaptive sampler estimates nothing.
     cm = run_campaign(_config(objective="divergence"), BASE, scripted, CFG, tmp_path / "c", scorer=scorer)
     assert "unsafe_correction_probability" not in cm["divergence"]
@@ -625,16 +628,25 @@ def test_the_divergence_scorer_takes_the_largest_feasible_state(monkeypatch):
         "c": [],
     }
 
+    class Record:  # the campaign's trace of an episode: the same as the scorer's but for "b"
+        def __init__(self, name):
+            self.name = name
+
+        def trace_sha256(self):
+            return "other" if self.name == "b" else f"sha-{self.name}"
+
     def sweep(scens, labels, policy, max_states, progress=None):
         assert max_states == 3
-        return [{"episode": labels[0], **r} for r in canned[scens[0]]], [{}]
+        rows = [{"episode": labels[0], **r} for r in canned[scens[0]]]
+        return rows, [{"critical": 1, "pre_collision": 0, "trace_sha256": f"sha-{scens[0]}"}]
 
     monkeypatch.setattr(compare, "sweep", sweep)
     seen = []
     score = divergence_scorer(None, 3, seen.append)
-    out = score(["a", "b", "c"], [None] * 3)
+    out = score(["a", "b", "c"], [Record(n) for n in "abc"])
     assert [v for v, _ in out] == [0.5, 0.0, 0.0]  # the MPC-infeasible states never count
-    assert out[0][1] == canned["a"] and seen == [3, 4, 4]
+    assert out[0][1] == [{**r, "trace_identical": True} for r in canned["a"]] and seen == [3, 4, 4]
+    assert out[1][1] == [{**canned["b"][0], "trace_identical": False}]
 
 
 def test_an_older_campaign_database_gains_the_divergence_columns(tmp_path):
