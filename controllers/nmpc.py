@@ -13,8 +13,8 @@ acceleration) over k = 0..H-1:
 F is the midpoint kinematic bicycle for vehicles and s' = v along the corridor for robots; the
 simulator's speed clamp becomes the bound 0 <= v <= v_max, which describes the same reachable
 trajectories. Obstacles are the disc covers (controllers/scene.py) of the other agents along given
-predicted poses (constant velocity or replayed). Each problem is built once per (class, H, mode)
-and re-solved with new parameters. Multi-start (``solve_multistart``) runs IPOPT from several
+predicted poses (constant velocity or replayed). Each problem is built once per (class, H, mode,
+obstacle-disc count) and re-solved with new parameters. Multi-start (``solve_multistart``) runs IPOPT from several
 initial guesses; the best feasible solution, re-checked independently against the exact model
 and then with FCL on exact boxes, is the MPC-optimal safe action.
 """
@@ -48,8 +48,9 @@ class NMPCConfig:
     margin_m: float = 0.05
     """Clearance added to the sum of disc radii, m."""
     max_obstacle_discs: int = 48
-    """Most obstacle discs one NLP takes. NLPs are built for 4, 8, 16, ... discs (the smallest
-    that holds the problem's), unused ones parked far away."""
+    """Most obstacle discs one NLP takes. An NLP is built for each disc count a problem has (``disc_count``):
+    a disc parked far away to fill a larger one would still add its inactive constraints to every IPOPT
+    iteration's linear system."""
     feasibility_tol: float = 1e-5
     """Largest constraint violation (m^2 for discs, m for the road) of a solution called feasible."""
     max_iter: int = 300
@@ -358,7 +359,7 @@ def _violation(p: MPCProblem, controls: np.ndarray, cfg: NMPCConfig) -> tuple[fl
 
 class _Built:
     """One NLP (CasADi SX expressions, IPOPT through ``nlpsol``), built once per class, horizon,
-    mode (first action fixed or free) and start kind (cold or warm IPOPT options)."""
+    mode (first action fixed or free), start kind (cold or warm IPOPT options) and obstacle-disc count."""
 
     def __init__(self, is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int):
         self.is_vehicle, self.cfg, self.fixed_first, self.warm = is_vehicle, cfg, fixed_first, warm
@@ -502,21 +503,21 @@ class _Built:
         }
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=512)  # both classes, modes and start kinds at every disc count of two horizons
 def _built(is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int) -> _Built:
     return _Built(is_vehicle, cfg, sim_cfg, fixed_first, warm, m)
 
 
-def disc_bucket(n_discs: int, cfg: NMPCConfig) -> int:
-    """The obstacle-disc count of the NLP that takes ``n_discs`` discs (module doc of _Built)."""
+def disc_count(n_discs: int, cfg: NMPCConfig) -> int:
+    """The obstacle-disc count of the NLP that takes ``n_discs`` discs: the same count, and one (parked far
+    away) for a problem without obstacles. Measured on `bench safety`'s warm H = 10 states, NLPs padded to
+    4, 8, 16, ... discs took twice the solve time and 24% more IPOPT iterations, at the same first actions
+    (within 7e-9); each NLP takes 50-230 ms to build, once."""
     if n_discs > cfg.max_obstacle_discs:
         raise ValueError(
             f"{n_discs} obstacle discs; the NMPC takes at most {cfg.max_obstacle_discs} (NMPCConfig.max_obstacle_discs)"
         )
-    m = 4
-    while m < n_discs:
-        m *= 2
-    return min(m, cfg.max_obstacle_discs)
+    return max(n_discs, 1)
 
 
 def _states_of(p: MPCProblem, controls: np.ndarray) -> np.ndarray:
@@ -538,7 +539,7 @@ def solve_start(
 ) -> tuple[StartRecord, dict]:
     """One IPOPT run from holding ``guess`` (2,) over the horizon (or from ``warm_from``'s solution)."""
     h = cfg.horizon
-    m = disc_bucket(p.obstacles_r.size, cfg)
+    m = disc_count(p.obstacles_r.size, cfg)
     built = _built(p.is_vehicle, cfg, p.sim_cfg, u0 is not None, warm_from is not None, m)
     if warm_from is not None:
         gu = np.vstack((warm_from["controls"][1:], warm_from["controls"][-1:]))

@@ -9,7 +9,17 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from controllers.nmpc import NMPCConfig, default_starts, problem_from_scene, safe_continuation, solve_multistart
+from controllers.nmpc import (
+    NMPCConfig,
+    _built,
+    _states_of,
+    default_starts,
+    disc_count,
+    problem_from_scene,
+    safe_continuation,
+    solve_multistart,
+    solve_start,
+)
 from controllers.scene import cv_prediction, disc_cover, scene_from_agents
 from sim.config import SimConfig
 
@@ -86,6 +96,31 @@ def test_multistart_never_worse_than_its_best_start_and_fcl_clean(seed):
         assert res.spread >= 0.0
         checked += 1
     assert checked >= 1
+
+
+def test_an_nlp_of_the_problems_own_disc_count_solves_the_padded_problem():
+    # Discs parked far away (as a larger NLP takes them) change nothing but the solve time.
+    assert [disc_count(n, NMPCConfig()) for n in (0, 1, 7, 48)] == [1, 1, 7, 48]
+    with pytest.raises(ValueError, match="max_obstacle_discs"):
+        disc_count(49, NMPCConfig())
+    scene, nominal = dense_state(3, 60)
+    cfg = NMPCConfig(horizon=10)
+    compared = 0
+    for i in np.nonzero(scene.active)[0][:6]:
+        nb = scene.neighbours(int(i), 25.0, 4)
+        p = problem_from_scene(scene, int(i), nominal[i], cv_prediction(scene, nb, cfg.horizon))
+        n = p.obstacles_r.size
+        if not 0 < n <= cfg.max_obstacle_discs - 8:
+            continue
+        rec, out = solve_start(p, p.nominal, cfg, "nominal")
+        assert out["m"] == n
+        gu = np.repeat(np.asarray(p.nominal, float)[None], cfg.horizon, 0)
+        padded = _built(p.is_vehicle, cfg, p.sim_cfg, False, False, n + 8).solve(p, gu, _states_of(p, gu))
+        assert padded["success"] == out["success"]
+        if out["success"]:
+            np.testing.assert_allclose(padded["controls"], out["controls"], atol=1e-5)
+            compared += 1
+    assert compared >= 3
 
 
 def test_fixed_first_action_mode():
