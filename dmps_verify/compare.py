@@ -80,23 +80,58 @@ class Recording:
 
 def record_episode(scenario: Scenario, policy) -> Recording:
     """Runs one episode under ``policy`` (a ``LoadedPolicy``) and keeps every step."""
+    return record_episodes([scenario], policy)[0]
+
+
+def record_episodes(scenarios: list[Scenario], policy) -> list[Recording]:
+    """Runs the episodes as one batch under ``policy`` and keeps every step of each, to its own end.
+
+    The batch is laid out as a campaign's rollout lays out the same scenarios (``falsification.rollout``,
+    slots for the most vehicles and robots of any of them), so each recording's trace is the rollout's bit for
+    bit, where a batch of one may round the policy's matrix products differently."""
     cfg = policy.cfg
-    env = IntersectionEnv(cfg, len(scenario.vehicles), len(scenario.robots))
-    obs = env.reset([scenario])
-    scenes, obs_l, nom_l, poses, status = [], [], [], [], []
+    n_v = max(len(s.vehicles) for s in scenarios)
+    n_r = max(len(s.robots) for s in scenarios)
+    env = IntersectionEnv(cfg, n_v, n_r)
+    obs = env.reset(scenarios)
+    n = len(scenarios)
+    scenes, obs_l, nom_l = ([[] for _ in range(n)] for _ in range(3))
+    poses, status, length = [], [], [0] * n
     while True:
         st = env.state
-        scenes.append(scene_from_state(env.batch, st, 0, cfg))
-        obs_l.append(obs[0].clone())
-        nom_l.append(policy.executed_nominal(env.batch, st, obs)[0].clone())
-        poses.append(torch.cat((st.pos_m[0], st.heading_rad[0, :, None]), -1).numpy().copy())
-        status.append(st.status[0].numpy().copy())
-        if bool(env.done().all()):
+        nominal = policy.executed_nominal(env.batch, st, obs)
+        done = env.done()
+        for b in range(n):
+            if length[b]:
+                continue
+            scenes[b].append(scene_from_state(env.batch, st, b, cfg))
+            obs_l[b].append(obs[b].clone())
+            nom_l[b].append(nominal[b].clone())
+            if bool(done[b]):
+                length[b] = len(scenes[b])  # the first done pose, inclusive
+        poses.append(torch.cat((st.pos_m, st.heading_rad[..., None]), -1).numpy().copy())
+        status.append(st.status.numpy().copy())
+        if all(length):
             break
         obs = env.step(policy(env.batch, st, obs)).obs
-    status = np.array(status)
-    on = on_map_of(status)
-    return Recording(scenes, obs_l, nom_l, np.array(poses), on, env.stepper.low, env.stepper.high, cfg, status)
+    poses_a, status_a = np.stack(poses, 1), np.stack(status, 1)  # (B, T, N, ...)
+    out = []
+    for b in range(n):
+        sb = status_a[b, : length[b]]
+        out.append(
+            Recording(
+                scenes[b],
+                obs_l[b],
+                nom_l[b],
+                poses_a[b, : length[b]],
+                on_map_of(sb),
+                env.stepper.low,
+                env.stepper.high,
+                cfg,
+                sb,
+            )
+        )
+    return out
 
 
 def _unit_dist(a, b) -> float:
@@ -319,15 +354,18 @@ def pick_states(crit: list, pre: list, quota: int) -> list:
     return pick + ([rest[k] for k in np.linspace(0, len(rest) - 1, n_rest).astype(int)] if n_rest else [])
 
 
-def sweep(scenarios: list, labels: list[int], policy, max_states: int, progress=None) -> tuple[list[dict], list[dict]]:
+def sweep(
+    scenarios: list, labels: list[int], policy, max_states: int, progress=None, recordings: list | None = None
+) -> tuple[list[dict], list[dict]]:
     """The sweep rows over the critical states of each scenario's episode (``max_states`` in all, an
     equal quota per episode), and per episode the counts of states found and the digest of the trace they
     were found on (``Recording.trace_sha256``). ``labels`` name the episodes in the rows; ``progress`` is called
-    with the number of rows so far."""
+    with the number of rows so far. ``recordings``: the episodes already recorded (``record_episodes``);
+    without them each is recorded alone."""
     rows, found = [], []
     quota = max(1, -(-max_states // max(len(scenarios), 1)))
-    for label, scen in zip(labels, scenarios, strict=True):
-        rec = record_episode(scen, policy)
+    for k, (label, scen) in enumerate(zip(labels, scenarios, strict=True)):
+        rec = record_episode(scen, policy) if recordings is None else recordings[k]
         crit = critical_states(rec, policy)
         pre = pre_collision_states(rec)
         pre_set = set(pre)

@@ -225,17 +225,20 @@ def divergence_scorer(policy, states_per_episode: int, progress: Callable[[int],
     ``states_per_episode`` of them only. An episode scores the largest ||a_d - a*|| over its states where the
     MPC finds a safe action, 0 when it has none; ``progress`` gets the states compared so far.
 
-    The episode is recorded alone (a batch of one), while the campaign simulated it in a batch, whose matrix
-    products may round differently in the last bits. Each state therefore carries ``trace_identical``: whether
-    the recorded trace equals the campaign's one, bit for bit (``EpisodeRecord.trace_sha256``)."""
+    The generation's episodes are recorded as one batch laid out as the local backend's rollout, so that their
+    states lie on the very traces FCL confirmed: a batch of one can round the policy's matrix products
+    differently in the last bits (by a few micrometres of position on the shipped campaigns,
+    docs/RESULTS.md). Each state carries ``trace_identical``: whether its recorded trace equals the campaign's,
+    bit for bit (``EpisodeRecord.trace_sha256``). It can differ where the episodes ran elsewhere (Ray)."""
     from dmps_verify import compare as cmp
 
     done = [0]
 
     def score(scenarios: list[Scenario], records: list) -> list[tuple[float, list[dict]]]:
         out = []
-        for scen, record in zip(scenarios, records, strict=True):
-            rows, found = cmp.sweep([scen], [0], policy, states_per_episode)
+        recordings = cmp.record_episodes(scenarios, policy) if scenarios else []
+        for scen, rec, record in zip(scenarios, recordings, records, strict=True):
+            rows, found = cmp.sweep([scen], [0], policy, states_per_episode, recordings=[rec])
             same = _identical(found[0], record.trace_sha256())["trace_identical"]
             for r in rows:
                 r.pop("episode")

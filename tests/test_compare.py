@@ -98,14 +98,17 @@ def test_critical_states_holds_every_strongly_corrected_active_agent_and_only_ac
     assert len(cmp.critical_states(rec, policy, correction_min=10.0)) <= len(crit)
 
 
-def test_a_recorded_episode_has_the_trace_of_the_campaign_rollout_at_a_batch_of_one():
-    # The divergence scorer marks its states by comparing these two digests, so they must agree where the
-    # two simulations are the same one.
+def test_recorded_episodes_have_the_traces_of_the_campaign_rollout_of_the_same_batch():
+    # The divergence scorer finds its states on these recordings and marks them by comparing the digests, so
+    # a batch recorded together must give the rollout's traces, bit for bit, each to its own end.
     from falsification.rollout import rollout
 
     pol = default_policy()
-    scen = generate("light", 5)
-    rec = cmp.record_episode(scen, pol)
-    alone = rollout([scen], pol, pol.cfg, len(scen.vehicles), len(scen.robots))[0]
-    assert rec.trace_sha256() == alone.trace_sha256()
-    np.testing.assert_array_equal(rec.status, alone.status)
+    scens = [generate("light", k) for k in (5, 6, 7)]
+    n_v, n_r = max(len(s.vehicles) for s in scens), max(len(s.robots) for s in scens)
+    recs = cmp.record_episodes(scens, pol)
+    for rec, ref in zip(recs, rollout(scens, pol, pol.cfg, n_v, n_r), strict=True):
+        assert rec.trace_sha256() == ref.trace_sha256()
+        assert len(rec.scenes) == len(rec.obs) == len(rec.nominal) == len(rec.poses) == len(ref.poses)
+    alone = rollout([scens[0]], pol, pol.cfg, len(scens[0].vehicles), len(scens[0].robots))[0]
+    assert cmp.record_episode(scens[0], pol).trace_sha256() == alone.trace_sha256()

@@ -635,11 +635,15 @@ def test_the_divergence_scorer_takes_the_largest_feasible_state(monkeypatch):
         def trace_sha256(self):
             return "other" if self.name == "b" else f"sha-{self.name}"
 
-    def sweep(scens, labels, policy, max_states, progress=None):
-        assert max_states == 3
+    def record_episodes(scens, policy):
+        return [f"recording-{s}" for s in scens]
+
+    def sweep(scens, labels, policy, max_states, progress=None, recordings=None):
+        assert max_states == 3 and recordings == [f"recording-{scens[0]}"]
         rows = [{"episode": labels[0], **r} for r in canned[scens[0]]]
         return rows, [{"critical": 1, "pre_collision": 0, "trace_sha256": f"sha-{scens[0]}"}]
 
+    monkeypatch.setattr(compare, "record_episodes", record_episodes)
     monkeypatch.setattr(compare, "sweep", sweep)
     seen = []
     score = divergence_scorer(None, 3, seen.append)
