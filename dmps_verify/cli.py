@@ -492,7 +492,13 @@ def cmd_compare(args) -> int:
     if args.agent is None or args.t is None:
         raise UsageError("compare needs --agent and --t (or --episodes N for a sweep)")
     scen = generate(args.scenario, args.seed) if args.scenario in DENSITIES else Scenario.load(args.scenario)
-    rec = cmp.record_episode(scen, policy)
+    rec, layout = cmp.record_counterexample(scen, policy)
+    if layout is not None and not layout["identical"]:
+        err_console.print(
+            f"warning: {args.scenario}: recorded at its campaign's batch layout ({layout['batch_row']} of"
+            f" {layout['batch_size']}, {layout['torch_threads']} threads), the trace differs from the confirmed one"
+            " (another controller or machine?); the states compared are this recording's"
+        )
     step = int(round(args.t / rec.cfg.dt_s))
     if not 0 <= step < len(rec.scenes):
         raise UsageError(f"--t {args.t} is outside the episode (0 to {(len(rec.scenes) - 1) * rec.cfg.dt_s:.1f} s)")
@@ -503,6 +509,7 @@ def cmd_compare(args) -> int:
     grid = cmp.safe_set_map(rec, step, args.agent, n=args.grid)
     png = cmp.plot_safe_set(grid, res, out / "safe_set.png")
     res["safe_set"] = {"grid": args.grid, "safe_share": float(grid["safe"].mean()), "png": png.name}
+    res["counterexample_trace"] = layout
     (out / "compare.json").write_text(json.dumps(res, indent=1) + "\n")
     console.print_json(json.dumps({k: res[k] for k in ("actions", "safe", "divergence")}))
     console.print(f"wrote {out / 'compare.json'} and {png}")

@@ -83,25 +83,26 @@ def record_episode(scenario: Scenario, policy) -> Recording:
     return record_episodes([scenario], policy)[0]
 
 
-def record_episodes(scenarios: list[Scenario], policy) -> list[Recording]:
+def record_episodes(scenarios: list[Scenario], policy, keep: list[int] | None = None) -> list[Recording]:
     """Runs the episodes as one batch under ``policy`` and keeps every step of each, to its own end.
 
     The batch is laid out as a campaign's rollout lays out the same scenarios (``falsification.rollout``,
     slots for the most vehicles and robots of any of them), so each recording's trace is the rollout's bit for
-    bit, where a batch of one may round the policy's matrix products differently."""
+    bit, where a batch of one may round the policy's matrix products differently. ``keep``: the rows to return
+    (all by default); the others are simulated only."""
     cfg = policy.cfg
     n_v = max(len(s.vehicles) for s in scenarios)
     n_r = max(len(s.robots) for s in scenarios)
     env = IntersectionEnv(cfg, n_v, n_r)
     obs = env.reset(scenarios)
-    n = len(scenarios)
-    scenes, obs_l, nom_l = ([[] for _ in range(n)] for _ in range(3))
-    poses, status, length = [], [], [0] * n
+    rows = list(range(len(scenarios))) if keep is None else list(keep)
+    scenes, obs_l, nom_l = ({b: [] for b in rows} for _ in range(3))
+    poses, status, length = [], [], dict.fromkeys(rows, 0)
     while True:
         st = env.state
         nominal = policy.executed_nominal(env.batch, st, obs)
         done = env.done()
-        for b in range(n):
+        for b in rows:
             if length[b]:
                 continue
             scenes[b].append(scene_from_state(env.batch, st, b, cfg))
@@ -109,21 +110,21 @@ def record_episodes(scenarios: list[Scenario], policy) -> list[Recording]:
             nom_l[b].append(nominal[b].clone())
             if bool(done[b]):
                 length[b] = len(scenes[b])  # the first done pose, inclusive
-        poses.append(torch.cat((st.pos_m, st.heading_rad[..., None]), -1).numpy().copy())
-        status.append(st.status.numpy().copy())
-        if all(length):
+        poses.append(torch.cat((st.pos_m[rows], st.heading_rad[rows, :, None]), -1).numpy().copy())
+        status.append(st.status[rows].numpy().copy())
+        if all(length.values()):
             break
         obs = env.step(policy(env.batch, st, obs)).obs
-    poses_a, status_a = np.stack(poses, 1), np.stack(status, 1)  # (B, T, N, ...)
+    poses_a, status_a = np.stack(poses, 1), np.stack(status, 1)  # (len(rows), T, N, ...)
     out = []
-    for b in range(n):
-        sb = status_a[b, : length[b]]
+    for k, b in enumerate(rows):
+        sb = status_a[k, : length[b]]
         out.append(
             Recording(
                 scenes[b],
                 obs_l[b],
                 nom_l[b],
-                poses_a[b, : length[b]],
+                poses_a[k, : length[b]],
                 on_map_of(sb),
                 env.stepper.low,
                 env.stepper.high,
@@ -132,6 +133,28 @@ def record_episodes(scenarios: list[Scenario], policy) -> list[Recording]:
             )
         )
     return out
+
+
+def record_counterexample(scenario: Scenario, policy) -> tuple[Recording, dict | None]:
+    """Records a scenario, at the batch layout and torch thread count its campaign simulated it at when it is
+    a counterexample file (``notes.falsification``), so that its states are those of the trace FCL confirmed.
+
+    Returns the recording and, for a counterexample, ``{"batch_size", "batch_row", "torch_threads",
+    "identical"}``: whether the recorded trace equals the stored one bit for bit (it cannot under another
+    controller or machine). Any other scenario is recorded alone, with None."""
+    notes = scenario.notes.get("falsification")
+    if not isinstance(notes, dict) or "trace_sha256" not in notes:
+        return record_episode(scenario, policy), None
+    size, row = int(notes["batch_size"]), int(notes["batch_row"])
+    own = torch.get_num_threads()
+    threads = int(notes.get("torch_threads", own))
+    torch.set_num_threads(threads)  # the matrix products' partition
+    try:
+        rec = record_episodes([scenario] * size, policy, keep=[row])[0]
+    finally:
+        torch.set_num_threads(own)
+    identical = rec.trace_sha256() == notes["trace_sha256"]
+    return rec, {"batch_size": size, "batch_row": row, "torch_threads": threads, "identical": identical}
 
 
 def _unit_dist(a, b) -> float:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sqlite3
@@ -698,6 +699,13 @@ def test_a_dmps_counterexample_replays_to_its_trace(tmp_path, capsys):
     capsys.readouterr()
     assert main(["replay", str(files[0])]) == 0
     assert json.loads(capsys.readouterr().out)["identical"]
+    # dmps-verify compare records it the same way, so its states are those of the confirmed trace.
+    from dmps_verify.compare import record_counterexample
+
+    scen = Scenario.load(files[0])
+    rec, layout = record_counterexample(scen, default_policy())
+    assert layout["identical"] and layout["torch_threads"] == torch.get_num_threads()
+    assert record_counterexample(dataclasses.replace(scen, notes={}), default_policy())[1] is None
 
 
 def test_bench_falsify_reports_both_parts(capsys):
