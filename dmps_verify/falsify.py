@@ -227,9 +227,10 @@ def divergence_scorer(policy, states_per_episode: int, progress: Callable[[int],
 
     The generation's episodes are recorded as one batch laid out as the local backend's rollout, so that their
     states lie on the very traces FCL confirmed: a batch of one can round the policy's matrix products
-    differently in the last bits (by a few micrometres of position on the shipped campaigns,
-    docs/RESULTS.md). Each state carries ``trace_identical``: whether its recorded trace equals the campaign's,
-    bit for bit (``EpisodeRecord.trace_sha256``). It can differ where the episodes ran elsewhere (Ray)."""
+    differently in the last bits (on the shipped campaigns, recorded alone, most episodes drifted by
+    micrometres and two of 480 by centimetres to metres: docs/RESULTS.md). Each state carries
+    ``trace_identical``: whether its recorded trace equals the campaign's, bit for bit
+    (``EpisodeRecord.trace_sha256``). It can differ where the episodes ran elsewhere (Ray)."""
     from dmps_verify import compare as cmp
 
     done = [0]
@@ -239,7 +240,7 @@ def divergence_scorer(policy, states_per_episode: int, progress: Callable[[int],
         recordings = cmp.record_episodes(scenarios, policy) if scenarios else []
         for scen, rec, record in zip(scenarios, recordings, records, strict=True):
             rows, found = cmp.sweep([scen], [0], policy, states_per_episode, recordings=[rec])
-            same = _identical(found[0], record.trace_sha256())["trace_identical"]
+            same = found[0]["trace_sha256"] == record.trace_sha256()
             for r in rows:
                 r.pop("episode")
                 r["trace_identical"] = same

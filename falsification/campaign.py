@@ -330,7 +330,7 @@ def divergence_summary(valid: list[EvalRow], top: int = 10, estimates_nominal: b
     """The divergence objective's figures: per-episode values, the classes of all compared states, and the
     ``top`` states where DMPS's corrected action lies farthest from the MPC-optimal safe action.
     ``trace_identical`` counts the episodes with compared states whose states were found on a trace identical,
-    bit for bit, to the one the campaign simulated (the scorer records each episode again, alone).
+    bit for bit, to the one the campaign simulated (the scorer records each generation again).
 
     With ``estimates_nominal`` (a non-adaptive sampler), ``unsafe_correction_probability`` estimates, under the
     nominal spawn-time distribution, how likely an episode is to hold a compared state (one of the critical
