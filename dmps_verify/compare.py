@@ -43,7 +43,7 @@ from controllers.nmpc import (
     solve_multistart,
 )
 from controllers.scene import Scene, replay_prediction, scene_from_state
-from falsification.rollout import trace_digest
+from falsification.rollout import torch_threads, trace_digest
 from sim.env import IntersectionEnv
 from sim.scenario import Scenario
 from sim.spaces import denormalize_action
@@ -146,13 +146,9 @@ def record_counterexample(scenario: Scenario, policy) -> tuple[Recording, dict |
     if not isinstance(notes, dict) or "trace_sha256" not in notes:
         return record_episode(scenario, policy), None
     size, row = int(notes["batch_size"]), int(notes["batch_row"])
-    own = torch.get_num_threads()
-    threads = int(notes.get("torch_threads", own))
-    torch.set_num_threads(threads)  # the matrix products' partition
-    try:
+    threads = int(notes.get("torch_threads", torch.get_num_threads()))
+    with torch_threads(threads):
         rec = record_episodes([scenario] * size, policy, keep=[row])[0]
-    finally:
-        torch.set_num_threads(own)
     identical = rec.trace_sha256() == notes["trace_sha256"]
     return rec, {"batch_size": size, "batch_row": row, "torch_threads": threads, "identical": identical}
 

@@ -16,7 +16,7 @@ import torch
 from dmps_verify.evaluate import code_fingerprint, import_closure, sources_digest
 from dmps_verify.simulate import make_controller
 from falsification.confirm import confirm
-from falsification.rollout import replay_layout
+from falsification.rollout import replay_layout, torch_threads
 from falsification.store import EvalRow
 from sim.config import SimConfig
 from sim.scenario import DENSITIES, Scenario, ScenarioError, generate
@@ -145,9 +145,7 @@ def replay(path: str | Path, choice: ControllerChoice) -> dict:
             "notes.falsification.campaign.controller",
             f"the counterexample was found with {recorded!r}, not {choice.identity!r}",
         )
-    threads = torch.get_num_threads()
-    torch.set_num_threads(int(notes.get("torch_threads", threads)))  # the matrix products' partition
-    try:
+    with torch_threads(int(notes.get("torch_threads", torch.get_num_threads()))):
         rec = replay_layout(
             scen,
             choice.controller,
@@ -157,8 +155,6 @@ def replay(path: str | Path, choice: ControllerChoice) -> dict:
             int(notes["batch_size"]),
             int(notes["batch_row"]),
         )
-    finally:
-        torch.set_num_threads(threads)
     conf = confirm(rec)
     digest = rec.trace_sha256()
     return {

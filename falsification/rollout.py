@@ -18,9 +18,10 @@ size and row, and a replay runs the same layout (``replay_layout``).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,6 +68,18 @@ class EpisodeRecord:
     def trace_sha256(self) -> str:
         """Digest of the poses and status codes, bit for bit: equal digests mean identical traces."""
         return trace_digest(self.poses, self.status)
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Runs the block at ``n`` torch threads, the partition of the matrix products a recorded trace depends on,
+    and restores the caller's count after."""
+    own = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(own)
 
 
 def trace_digest(poses: np.ndarray, status: np.ndarray) -> str:
