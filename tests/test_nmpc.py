@@ -253,3 +253,51 @@ def test_between_sample_bounds_hold_beside_the_ego_path(
     side = pose[0, 2] + bearing  # bearing from the ego's heading
     poses[:, 0, :2] += anchor + gap * np.array([math.cos(side), math.sin(side)]) - here
     _assert_between_bounds(scene, poses, ego_poses)
+
+
+def _ego_share_motion(ego_kind: str, ego_speed: float, seed: int, bang_bang: bool, steady=None):
+    """The ego's own motion between constrained instants against ``_ego_between``'s shares: per instant, the
+    largest chord of any disc centre's path, the largest distance of that path from its chord, and the shares."""
+    from controllers.nmpc import _ego_between, _rollout, disc_centres
+
+    scene, _, ego_poses = _between_case(ego_kind, ego_speed, "robot", 0.0, 0.0, seed, bang_bang)
+    cfg = NMPCConfig(horizon=len(ego_poses) - 1)
+    veh = ego_kind == "vehicle"
+    if steady is not None:  # the same control at every step
+        p = problem_from_scene(scene, 0, np.array([1.0, 0.0]), cv_prediction(scene, np.array([1]), cfg.horizon))
+        ego_poses, _ = _rollout(p, np.tile(steady, (cfg.horizon, 1)))
+    chord_share, sag_share = _ego_between(veh, float(scene.speed_mps[0]), scene.half_extent_m[0], CFG, cfg)
+    offsets = disc_cover(scene.half_extent_m[0]).offsets_m
+    f = np.linspace(0.0, 1.0, 129)
+    chord, sag = 0.0, 0.0
+    for t in range(cfg.horizon):
+        e = disc_centres(_lerp(ego_poses[t], ego_poses[t + 1], f), offsets)  # (F, n, 2)
+        for a, b in ((0, 64), (64, 128)):
+            for k in range(len(offsets)):
+                path, c0, c1 = e[a : b + 1, k], e[a, k], e[b, k]
+                d = c1 - c0
+                s = np.clip((path - c0) @ d / max(float(d @ d), 1e-300), 0.0, 1.0)
+                chord = max(chord, float(np.linalg.norm(d)))
+                sag = max(sag, float(np.linalg.norm(path - c0 - s[:, None] * d, axis=1).max()))
+    return chord, sag, chord_share, sag_share
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from(["vehicle", "robot"]), st.floats(0.0, 1.0), st.integers(0, 2**31 - 1), st.booleans())
+def test_the_egos_shares_bound_its_own_disc_paths(ego_kind, ego_speed, seed, bang_bang):
+    """Each share of ``_ego_between`` holds alone on the ego's interpolated motion: no disc centre's path between
+    two constrained instants has a longer chord than the chord share or leaves that chord by more than the sag
+    share. (The combined bound's tests cannot bite the sag share: the chord share's slack covers it there.)"""
+    chord, sag, chord_share, sag_share = _ego_share_motion(ego_kind, ego_speed, seed, bang_bang)
+    assert chord <= chord_share + 1e-9
+    assert sag <= sag_share + 1e-9
+
+
+@pytest.mark.parametrize("steer", [1.0, -1.0])
+def test_a_vehicle_at_full_speed_and_steering_leaves_its_chords_by_most_of_the_sag_share(steer):
+    """The sag share is not vacuous: a vehicle at full speed and full steering moves its discs off their chords
+    by more than half of it (0.63 measured), so a bound without it would not hold on the ego's own paths."""
+    chord, sag, chord_share, sag_share = _ego_share_motion("vehicle", 1.0, 0, False, steady=[1.0, steer])
+    assert sag_share > 0.0
+    assert 0.5 * sag_share < sag <= sag_share + 1e-9
+    assert 0.5 * chord_share < chord <= chord_share + 1e-9
