@@ -66,12 +66,13 @@ def main() -> None:
             pairs += 1
             same_states += (sa["t_s"], sa["agent"]) == (sb["t_s"], sb["agent"])
             delta = gap(sa.get("dmps_to_mpc"), sb.get("dmps_to_mpc"))
-            if sa["classification"] != sb["classification"] or delta > 1e-6:
+            relocated = (sa["t_s"], sa["agent"]) != (sb["t_s"], sb["agent"])
+            if sa["classification"] != sb["classification"] or delta > 1e-6 or relocated:
                 moved.append((delta, i, src, sa, sb))
         for src in sorted(set(a) ^ set(b)):
             print(f"eval {i}: state {src!r} only in the {'old' if src in a else 'new'} run")
     print(f"states matched by (episode, source, order): {pairs}; same time and agent {same_states}")
-    print(f"states whose class moved or whose ||a_d - a*|| moved by more than 1e-6: {len(moved)}")
+    print(f"states whose class or ||a_d - a*|| (by > 1e-6), time or agent moved: {len(moved)}")
     for _, i, src, sa, sb in sorted(moved, key=lambda m: -m[0]):
         where = f"t {sa['t_s']} agent {sa['agent']}"
         if (sa["t_s"], sa["agent"]) != (sb["t_s"], sb["agent"]):
