@@ -274,6 +274,9 @@ def bench_safety(
       holding the nominal action. Warm: from the previous step's solution and multipliers, shifted.
       Multi-start: 6 starts (nominal, brake, DMPS, CBF, 2 random) plus the FCL re-check.
       ``nmpc_h10_no_swept_bound_warm`` repeats the warm H = 10 solves without ``NMPCConfig.swept_bound``.
+      Every NMPC key also comes per class (``..._vehicle``, ``..._robot``): the classes' solve times barely
+      overlap and half the agents are of each, so the pooled p50 is the midpoint of the gap between the
+      slowest robot solves and the fastest vehicle ones, and moves with those few.
     """
     import numpy as np
 
@@ -351,12 +354,14 @@ def bench_safety(
     cands.sort()
     chosen = [c for c in cands if c[3]][: nmpc_agents // 2] + [c for c in cands if not c[3]][: nmpc_agents // 2]
     extra: dict = {"nmpc_iterations": {}, "nmpc_feasible_share": {}}
+    by_class: dict[str, tuple[list[float], list[bool]]] = {}  # NMPC key -> (times, is vehicle)
     # h10_no_swept_bound: the same solves with the sample distances of radii plus margin only (no
     # ``NMPCConfig.swept_bound``), so that the run itself gives the cost of that bound as a ratio.
     for key, horizon, bound in (("h10", 10, True), ("h10_no_swept_bound", 10, False), ("h30", 30, True)):
         cfg = NMPCConfig(horizon=horizon, swept_bound=bound)
         cold, warm, iters_c, iters_w, feas = [], [], [], [], []
-        for _, b, i, _veh in chosen:
+        cold_veh, warm_veh = [], []  # the class of each timed solve
+        for _, b, i, veh in chosen:
             say(f"nmpc H={horizon} agent {b}/{i}")
             prev = None
             for k in range(len(states)):
@@ -367,10 +372,12 @@ def bench_safety(
                 if key == "h10":
                     rec, _ = solve_start(p, p.nominal, cfg, "nominal")
                     cold.append(rec.solve_ms * 1e-3)
+                    cold_veh.append(veh)
                     iters_c.append(rec.iterations)
                 if prev is not None and prev[0].feasible:
                     rec, out = solve_start(p, p.nominal, cfg, "warm", warm_from=prev[1])
                     warm.append(rec.solve_ms * 1e-3)
+                    warm_veh.append(veh)
                     iters_w.append(rec.iterations)
                 else:
                     rec, out = solve_start(p, p.nominal, cfg, "nominal")
@@ -379,14 +386,16 @@ def bench_safety(
         if cold:
             lat[f"nmpc_{key}_cold"] = cold
             extra["nmpc_iterations"][f"{key}_cold_median"] = float(np.median(iters_c))
+            by_class[f"nmpc_{key}_cold"] = (cold, cold_veh)
         lat[f"nmpc_{key}_warm"] = warm
+        by_class[f"nmpc_{key}_warm"] = (warm, warm_veh)
         extra["nmpc_iterations"][f"{key}_warm_median"] = float(np.median(iters_w)) if iters_w else None
         extra["nmpc_feasible_share"][key] = float(np.mean(feas)) if feas else None
     say("nmpc multi-start")
     cfg = NMPCConfig(horizon=10)
-    multi = []
+    multi, multi_veh = [], []
     cbf_start = CBFFilter()  # the CBF action as a start (not timed): one OSQP set-up for all
-    for _, b, i, _veh in chosen:
+    for _, b, i, veh in chosen:
         for k in range(0, len(states), 3):
             scene, nom = scenes[k * n_scenes + b]
             if not scene.active[i]:
@@ -399,7 +408,14 @@ def bench_safety(
             t0 = time.perf_counter()
             solve_multistart(p, cfg, starts)
             multi.append(time.perf_counter() - t0)
+            multi_veh.append(veh)
     lat["nmpc_multistart"] = multi
+    by_class["nmpc_multistart"] = (multi, multi_veh)
+    # Per class: a vehicle's NLP (four states, two controls, a cover of several discs) solves several times
+    # slower than a robot's, and the bench times as many of each, so a pooled median lies in the gap between them.
+    for key, (times, veh) in by_class.items():
+        for name, want in (("vehicle", True), ("robot", False)):
+            lat[f"{key}_{name}"] = [t for t, v in zip(times, veh, strict=True) if v == want]
     out = {k: _percentiles(v) for k, v in lat.items() if v}
     out["settings"] = {
         "threads": torch.get_num_threads(),

@@ -27,3 +27,7 @@ def test_bench_safety_json(capfd):
         rec = res[key]
         assert rec["n"] >= 1
         assert 0 < rec["p50_ms"] <= rec["p90_ms"] <= rec["p99_ms"]
+    # every NMPC key also per class, the two classes' solves making up the pooled ones
+    assert [a["vehicle"] for a in res["settings"]["nmpc_agents"]] == [True, False]
+    for key in (k for k in KEYS if k.startswith("nmpc_")):
+        assert res[f"{key}_vehicle"]["n"] + res[f"{key}_robot"]["n"] == res[key]["n"]
