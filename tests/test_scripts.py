@@ -1,5 +1,6 @@
 """The scripts that choose, copy and time the iterates to ship (take_iterate.py, failed_runs.py, matrix_times.py),
-and the delay breakdown behind docs/RESULTS.md (delay_breakdown.py)."""
+the delay breakdown behind docs/RESULTS.md (delay_breakdown.py), and the comparison of two divergence runs
+(divergence_rerun_diff.py)."""
 
 import importlib.util
 import json
@@ -242,3 +243,47 @@ def test_am_stuck_diag_eager_controller_takes_the_fastest_action_its_mask_allows
             checked += 1
         obs = env.step(action).obs
     assert checked > 500
+
+
+def _divergence_db(folder: Path, rows: list[tuple]) -> None:
+    """A campaign database holding the columns divergence_rerun_diff.py reads: (idx, digest, verdict, states)."""
+    import sqlite3
+
+    folder.mkdir()
+    con = sqlite3.connect(folder / "campaign.sqlite")
+    con.execute("CREATE TABLE evals (idx INTEGER PRIMARY KEY, trace_sha256 TEXT, verdict TEXT, states TEXT)")
+    con.executemany("INSERT INTO evals VALUES (?, ?, ?, ?)", [(i, d, v, json.dumps(s)) for i, d, v, s in rows])
+    con.commit()
+    con.close()
+
+
+def test_divergence_rerun_diff_reports_traces_moved_states_and_unsafe_episodes(tmp_path):
+    def state(source, t, cls, dist):
+        return {"source": source, "t_s": t, "agent": 3, "classification": cls, "dmps_to_mpc": dist}
+
+    safe = state("critical", 4.0, "safe and close", 0.01)
+    _divergence_db(
+        tmp_path / "old",
+        [
+            (0, "a", "confirmed", [safe, state("pre-collision", 9.0, "no safe action", float("nan"))]),
+            (1, "b", "clear", [safe, state("critical", 7.0, "safe and close", 0.02)]),
+            (2, "c", "confirmed", [state("pre-collision", 5.0, "under-corrected", 0.4)]),
+        ],
+    )
+    _divergence_db(
+        tmp_path / "new",
+        [
+            (0, "a", "confirmed", [safe, state("pre-collision", 9.0, "wrong direction", 0.8)]),
+            (1, "b2", "clear", [safe, state("critical", 7.1, "safe and close", 0.02)]),
+            (2, "c", "confirmed", [state("pre-collision", 5.0, "under-corrected", 0.4)]),
+        ],
+    )
+    done = script("divergence_rerun_diff.py", str(tmp_path / "old"), str(tmp_path / "new"))
+    assert done.returncode == 0, done.stderr
+    out = done.stdout
+    assert "same trace digest 2/3, same verdict 3/3" in out
+    assert "states matched by (episode, source, order): 5; same time and agent 4" in out
+    assert "moved: 2" in out  # eval 0's class, eval 1's second state taken a step later
+    assert "eval 0 ('pre-collision', 0) (t 9.0 agent 3): no safe action -> wrong direction" in out
+    assert "eval 1 ('critical', 1) (t 7.0 agent 3 -> t 7.1 agent 3)" in out
+    assert "old 1 [2], new 2 [0, 2]" in out and "only old [], only new [0]" in out
