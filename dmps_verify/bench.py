@@ -274,9 +274,10 @@ def bench_safety(
       holding the nominal action. Warm: from the previous step's solution and multipliers, shifted.
       Multi-start: 6 starts (nominal, brake, DMPS, CBF, 2 random) plus the FCL re-check.
       ``nmpc_h10_no_swept_bound_warm`` repeats the warm H = 10 solves without ``NMPCConfig.swept_bound``.
-      Every NMPC key also comes per class (``..._vehicle``, ``..._robot``): the classes' solve times barely
-      overlap and half the agents are of each, so the pooled p50 is the midpoint of the gap between the
-      slowest robot solves and the fastest vehicle ones, and moves with those few.
+      Every NMPC key also comes per class (``..._vehicle``, ``..._robot``). A vehicle's solves take several
+      times a robot's and half the agents are of each class, so the pooled p50 falls where the two classes
+      meet (for the cold solves, which do not overlap, midway between the slowest robot solve and the fastest
+      vehicle one) and moves with those few solves rather than with either class.
     """
     import numpy as np
 
