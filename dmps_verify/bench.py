@@ -412,8 +412,7 @@ def bench_safety(
             multi_veh.append(veh)
     lat["nmpc_multistart"] = multi
     by_class["nmpc_multistart"] = (multi, multi_veh)
-    # Per class: a vehicle's NLP (four states, two controls, a cover of several discs) solves several times
-    # slower than a robot's, and the bench times as many of each, so a pooled median lies in the gap between them.
+    # per class as well (docstring: the pooled median lies where the classes meet)
     for key, (times, veh) in by_class.items():
         for name, want in (("vehicle", True), ("robot", False)):
             lat[f"{key}_{name}"] = [t for t, v in zip(times, veh, strict=True) if v == want]

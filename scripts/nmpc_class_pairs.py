@@ -8,8 +8,8 @@ Usage:
   median solve time of each class and of both pooled, and the gap between the classes (slowest robot solve,
   fastest vehicle solve).
 
-Like ``scripts/nmpc_warm_pairs.py`` it repeats the bench's agent choice and loop instead of calling a helper, so that
-it runs under older trees (d249531 in docs/BENCHMARKS.md).
+Like ``scripts/nmpc_warm_pairs.py`` (whose agent choice it shares) it repeats the bench's loop instead of calling a
+helper, so that it runs under older trees (d249531 in docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import numpy as np
 
 def run(path: str) -> None:
     import torch
+    from nmpc_warm_pairs import bench_agents  # scripts/ is on the path when this file runs
 
     from controllers.nmpc import NMPCConfig, problem_for, solve_start
     from controllers.scene import scene_from_state
@@ -36,14 +37,7 @@ def run(path: str) -> None:
         for env, _, nom in states
         for b in range(n_scenes)
     ]
-    cands = []
-    for b, (scene, _) in enumerate(scenes[:n_scenes]):
-        for i in np.nonzero(scene.active)[0]:
-            d = np.hypot(*(scene.pos_m[scene.active] - scene.pos_m[i]).T)
-            d = np.sort(d)[1] if d.size > 1 else np.inf
-            cands.append((d, b, int(i), bool(scene.is_vehicle[i])))
-    cands.sort()
-    chosen = [c for c in cands if c[3]][:4] + [c for c in cands if not c[3]][:4]
+    chosen = bench_agents(scenes, n_scenes)
     cfg = NMPCConfig(horizon=10)
     rows = []
     for _, b, i, veh in chosen:

@@ -19,6 +19,19 @@ from controllers.scene import scene_from_state
 from dmps_verify import bench
 
 
+def bench_agents(scenes: list, n_scenes: int, per_class: int = 4) -> list[tuple[float, int, int, bool]]:
+    """``(nearest distance, scene, agent, is vehicle)`` of the bench's NMPC agents: the ``per_class`` vehicles and
+    robots of the first state's ``n_scenes`` scenes (``(scene, nominal)`` pairs) with the nearest neighbour."""
+    cands = []
+    for b, (scene, _) in enumerate(scenes[:n_scenes]):
+        for i in np.nonzero(scene.active)[0]:
+            d = np.hypot(*(scene.pos_m[scene.active] - scene.pos_m[i]).T)
+            d = np.sort(d)[1] if d.size > 1 else np.inf
+            cands.append((d, b, int(i), bool(scene.is_vehicle[i])))
+    cands.sort()
+    return [c for c in cands if c[3]][:per_class] + [c for c in cands if not c[3]][:per_class]
+
+
 def main() -> None:
     torch.set_num_threads(1)
     _, _, cfg = bench._dmps_model()
@@ -31,14 +44,7 @@ def main() -> None:
             scenes.append((scene, nom[b].double().numpy()))
             digest.update(np.round(scene.pos_m[scene.active], 6).tobytes())
             digest.update(np.round(scenes[-1][1], 6).tobytes())
-    cands = []
-    for b, (scene, _) in enumerate(scenes[:2]):
-        for i in np.nonzero(scene.active)[0]:
-            d = np.hypot(*(scene.pos_m[scene.active] - scene.pos_m[i]).T)
-            d = np.sort(d)[1] if d.size > 1 else np.inf
-            cands.append((d, b, int(i), bool(scene.is_vehicle[i])))
-    cands.sort()
-    chosen = [c for c in cands if c[3]][:4] + [c for c in cands if not c[3]][:4]
+    chosen = bench_agents(scenes, 2)
     kw = {"swept_bound": False} if "swept_bound" in NMPCConfig.__dataclass_fields__ else {}
     ncfg = NMPCConfig(horizon=10, **kw)
     out = {}
