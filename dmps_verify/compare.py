@@ -43,7 +43,7 @@ from controllers.nmpc import (
     solve_multistart,
 )
 from controllers.scene import Scene, replay_prediction, scene_from_state
-from falsification.rollout import torch_threads, trace_digest
+from falsification.rollout import layout_batch, torch_threads, trace_digest
 from sim.env import IntersectionEnv
 from sim.scenario import Scenario
 from sim.spaces import denormalize_action
@@ -148,7 +148,7 @@ def record_counterexample(scenario: Scenario, policy) -> tuple[Recording, dict |
     size, row = int(notes["batch_size"]), int(notes["batch_row"])
     threads = int(notes.get("torch_threads", torch.get_num_threads()))
     with torch_threads(threads):
-        rec = record_episodes([scenario] * size, policy, keep=[row])[0]
+        rec = record_episodes(layout_batch(scenario, size, row), policy, keep=[row])[0]
     identical = rec.trace_sha256() == notes["trace_sha256"]
     return rec, {"batch_size": size, "batch_row": row, "torch_threads": threads, "identical": identical}
 

@@ -173,8 +173,14 @@ def rollout(
 def replay_layout(
     scen: Scenario, controller: Controller, cfg: SimConfig, n_vehicles: int, n_robots: int, batch_size: int, row: int
 ) -> EpisodeRecord:
-    """Re-simulates one scenario at the batch size and row it first ran at (every row a copy of it),
-    which reproduces its trace bit for bit on the same machine and thread count."""
+    """Re-simulates one scenario at the batch size and row it first ran at (``layout_batch``), which reproduces
+    its trace bit for bit on the same machine and thread count."""
+    return rollout(layout_batch(scen, batch_size, row), controller, cfg, n_vehicles, n_robots)[row]
+
+
+def layout_batch(scen: Scenario, batch_size: int, row: int) -> list[Scenario]:
+    """The batch a replay of a scenario found at ``row`` of a batch of ``batch_size`` runs: every row a copy of
+    it."""
     if not 0 <= row < batch_size:
         raise ValueError(f"row {row} is outside a batch of {batch_size}")
-    return rollout([scen] * batch_size, controller, cfg, n_vehicles, n_robots)[row]
+    return [scen] * batch_size
