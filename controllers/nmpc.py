@@ -36,6 +36,8 @@ from sim.dynamics import path_step, vehicle_step
 from sim.fcl_check import check_trajectory
 from sim.map import ROAD_EDGE_Y_M
 
+SOLVERS = ("ipopt", "fatrop")
+
 
 @dataclass(frozen=True)
 class NMPCConfig:
@@ -62,6 +64,9 @@ class NMPCConfig:
     random_starts: int = 2
     """Random initial guesses in addition to the named ones."""
     seed: int = 0
+    solver: str = "ipopt"
+    """``"ipopt"`` (the reference: IPOPT with MUMPS) or ``"fatrop"``: the same NLP in stage order, solved by
+    Fatrop's interior point, whose Riccati recursion exploits the horizon's structure (``_StagedBuilt``)."""
 
     @property
     def instants_per_step(self) -> int:
@@ -75,6 +80,8 @@ class NMPCConfig:
             raise ValueError("NMPCConfig.rho and margin_m must be >= 0")
         if self.max_obstacle_discs < 1 or self.max_iter < 1 or self.random_starts < 0:
             raise ValueError("NMPCConfig.max_obstacle_discs, max_iter must be >= 1, random_starts >= 0")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"NMPCConfig.solver must be one of {SOLVERS}, got {self.solver!r}")
 
 
 @dataclass(frozen=True)
@@ -357,6 +364,46 @@ def _violation(p: MPCProblem, controls: np.ndarray, cfg: NMPCConfig) -> tuple[fl
     return worst, poses
 
 
+def _sym_model(is_vehicle: bool, sim_cfg: SimConfig):
+    """``(half extent, top speed, step)`` of the ego's class, ``step(x, u)`` the simulator's discrete model as
+    CasADi expressions (sim/dynamics.py): the midpoint kinematic bicycle, or a corridor's s and speed."""
+    dt = sim_cfg.dt_s
+    if is_vehicle:
+        vc = sim_cfg.vehicle
+        mid, hal = accel_map(vc)
+        l_r = 0.5 * vc.wheelbase_m
+
+        def step(state, u):
+            x, y, psi, v = state[0], state[1], state[2], state[3]
+            a = mid + hal * u[0]
+            beta = ca.atan(0.5 * ca.tan(vc.steer_max_rad * u[1]))
+            v1 = v + a * dt
+            vm = 0.5 * (v + v1)
+            psi1 = psi + vm / l_r * ca.sin(beta) * dt
+            course = 0.5 * (psi + psi1) + beta
+            return ca.vertcat(x + vm * dt * ca.cos(course), y + vm * dt * ca.sin(course), psi1, v1)
+
+        return np.array([0.5 * vc.length_m, 0.5 * vc.width_m]), vc.speed_max_mps, step
+    rc = sim_cfg.robot
+    mid, hal = accel_map(rc)
+
+    def step(state, u):
+        s_, v = state[0], state[1]
+        v1 = v + (mid + hal * u[0]) * dt
+        return ca.vertcat(s_ + 0.5 * (v + v1) * dt, v1)
+
+    return np.array([0.5 * rc.length_m, 0.5 * rc.width_m]), rc.speed_max_mps, step
+
+
+def _sym_centres(is_vehicle: bool, offsets, state, route) -> list:
+    """The ego's disc centres at ``state`` (robots: along the corridor ``route`` = entry x, y, heading)."""
+    if is_vehicle:
+        cx, cy, psi = state[0], state[1], state[2]
+        return [(cx + o * ca.cos(psi), cy + o * ca.sin(psi)) for o in offsets]
+    ex, ey, hd = route[0], route[1], route[2]
+    return [(ex + (state[0] + o) * ca.cos(hd), ey + (state[0] + o) * ca.sin(hd)) for o in offsets]
+
+
 class _Built:
     """One NLP (CasADi SX expressions, IPOPT through ``nlpsol``), built once per class, horizon,
     mode (first action fixed or free), start kind (cold or warm IPOPT options) and obstacle-disc count."""
@@ -364,7 +411,6 @@ class _Built:
     def __init__(self, is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int):
         self.is_vehicle, self.cfg, self.fixed_first, self.warm = is_vehicle, cfg, fixed_first, warm
         h = cfg.horizon
-        dt = sim_cfg.dt_s
         nu = 2 if is_vehicle else 1
         nx = 4 if is_vehicle else 2
         U = ca.SX.sym("U", nu, h)
@@ -379,45 +425,17 @@ class _Built:
         for k in range(1, h):
             obj += cfg.rho * ca.sumsqr(U[:, k] - U[:, k - 1])
         g, lbg, ubg = [X[:, 0] - p_x0], [np.zeros(nx)], [np.zeros(nx)]
-        if is_vehicle:
-            vc = sim_cfg.vehicle
-            half = np.array([0.5 * vc.length_m, 0.5 * vc.width_m])
-            mid, hal = accel_map(vc)
-            l_r = 0.5 * vc.wheelbase_m
-            v_max = vc.speed_max_mps
-            for k in range(h):
-                x, y, psi, v = X[0, k], X[1, k], X[2, k], X[3, k]
-                a = mid + hal * U[0, k]
-                beta = ca.atan(0.5 * ca.tan(vc.steer_max_rad * U[1, k]))
-                v1 = v + a * dt
-                vm = 0.5 * (v + v1)
-                psi1 = psi + vm / l_r * ca.sin(beta) * dt
-                course = 0.5 * (psi + psi1) + beta
-                nxt = ca.vertcat(x + vm * dt * ca.cos(course), y + vm * dt * ca.sin(course), psi1, v1)
-                g.append(X[:, k + 1] - nxt)
-                lbg.append(np.zeros(nx))
-                ubg.append(np.zeros(nx))
-        else:
-            rc = sim_cfg.robot
-            half = np.array([0.5 * rc.length_m, 0.5 * rc.width_m])
-            mid, hal = accel_map(rc)
-            v_max = rc.speed_max_mps
-            for k in range(h):
-                s_, v = X[0, k], X[1, k]
-                v1 = v + (mid + hal * U[0, k]) * dt
-                g.append(X[:, k + 1] - ca.vertcat(s_ + 0.5 * (v + v1) * dt, v1))
-                lbg.append(np.zeros(nx))
-                ubg.append(np.zeros(nx))
+        half, v_max, step = _sym_model(is_vehicle, sim_cfg)
+        for k in range(h):
+            g.append(X[:, k + 1] - step(X[:, k], U[:, k]))
+            lbg.append(np.zeros(nx))
+            ubg.append(np.zeros(nx))
         cov = disc_cover(half)
         self.cover = cov
         edge = ROAD_EDGE_Y_M - cov.radius_m
 
         def sym_disc_centres(state):
-            if is_vehicle:
-                cx, cy, psi = state[0], state[1], state[2]
-                return [(cx + o * ca.cos(psi), cy + o * ca.sin(psi)) for o in cov.offsets_m]
-            ex, ey, hd = p_route[0], p_route[1], p_route[2]
-            return [(ex + (state[0] + o) * ca.cos(hd), ey + (state[0] + o) * ca.sin(hd)) for o in cov.offsets_m]
+            return _sym_centres(is_vehicle, cov.offsets_m, state, p_route)
 
         for k in range(1, h + 1):
             ob = p_obs[:, k * m : (k + 1) * m]
@@ -465,47 +483,188 @@ class _Built:
         self.solver = ca.nlpsol("nmpc", "ipopt", nlp, {"print_time": False, "error_on_fail": False, "ipopt": opts})
         self.nu, self.nx, self.m = nu, nx, m
 
-    def solve(self, p: MPCProblem, guess_u: np.ndarray, guess_x: np.ndarray, u0=None, lam=None):
-        m, h, nu, nx = self.m, self.cfg.horizon, self.nu, self.nx
-        n_obs = p.obstacles_r.size
-        if n_obs > m:
-            raise ValueError(f"{n_obs} obstacle discs; the NMPC was built for {m} (NMPCConfig.max_obstacle_discs)")
-        obs = np.full((h + 1, m, 2), 1e4)
-        obs[:, :n_obs] = p.obstacles_xy[: h + 1]
-        rsq = np.zeros(m)
-        rsq[:n_obs] = sample_distance(p, self.cfg) ** 2
+    def point(self, p: MPCProblem, guess_u: np.ndarray, guess_x: np.ndarray, u0=None) -> tuple[np.ndarray, np.ndarray]:
+        """``(z, parameters)`` of this NLP for inputs ``guess_u`` (H, 2) and states ``guess_x`` (H + 1, nx)."""
+        nu = self.nu
+        obs, rsq = _obstacle_parameters(p, self.cfg, self.m)
         u0v = np.zeros(nu) if u0 is None else np.asarray(u0, float)[:nu]
         par = np.concatenate(
             (p.x0, p.nominal[:nu], obs.transpose(0, 1, 2).reshape(-1), rsq, np.asarray(p.route, float), u0v)
         )
-        z0 = np.concatenate((guess_u[:, :nu].reshape(-1), guess_x.reshape(-1)))
-        kw = {"x0": z0, "p": par, "lbx": self.lbx, "ubx": self.ubx, "lbg": self.lbg, "ubg": self.ubg}
-        if lam is not None:
-            kw["lam_g0"], kw["lam_x0"] = lam
-        t0 = time.perf_counter()
-        sol = self.solver(**kw)
-        ms = 1e3 * (time.perf_counter() - t0)
-        stats = self.solver.stats()
-        z = np.asarray(sol["x"]).ravel()
-        u = z[: nu * h].reshape(h, nu)
-        controls = np.zeros((h, 2))
-        controls[:, :nu] = u
-        return {
-            "status": stats["return_status"],
-            "success": bool(stats["success"]),
-            "objective": float(sol["f"]),
-            "controls": controls,
-            "states": z[nu * h :].reshape(h + 1, nx),
-            "lam": (np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()),
-            "solve_ms": ms,
-            "iterations": int(stats["iter_count"]),
-            "m": m,
-        }
+        return np.concatenate((guess_u[:, :nu].reshape(-1), guess_x.reshape(-1))), par
+
+    def bounds(self, p: MPCProblem, u0=None) -> tuple[np.ndarray, np.ndarray]:
+        return self.lbx, self.ubx
+
+    def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(inputs (H, nu), states (H + 1, nx))`` of a decision vector."""
+        h, nu = self.cfg.horizon, self.nu
+        return z[: nu * h].reshape(h, nu), z[nu * h :].reshape(h + 1, self.nx)
+
+    def solve(self, p: MPCProblem, guess_u: np.ndarray, guess_x: np.ndarray, u0=None, lam=None):
+        return _solve(self, p, guess_u, guess_x, u0, lam)
+
+
+class _StagedBuilt:
+    """``_Built``'s NLP in stage order, for Fatrop: z = (x_0, u_0, x_1, u_1, ..., x_H), each stage's constraints
+    after its gap-closing dynamics, so that CasADi detects the optimal control structure (``structure_detection``)
+    and Fatrop solves each Newton system by a Riccati recursion over the horizon instead of one sparse LDL^T of
+    the whole KKT system. Two rewrites keep every term inside a stage, and both leave the feasible set and the
+    optimum unchanged: the state carries the previous input (x_k = (state_k, u_{k-1})), so the smoothness term
+    is stage-local; and a step's midpoint rows take the next state as the model's step from this stage rather
+    than the next stage's variables. The initial state (and, with ``fixed_first``, u_0) are fixed by bounds."""
+
+    def __init__(self, is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int):
+        self.is_vehicle, self.cfg, self.fixed_first, self.warm = is_vehicle, cfg, fixed_first, warm
+        h = cfg.horizon
+        nu = 2 if is_vehicle else 1
+        nx = 4 if is_vehicle else 2
+        na = nx + nu
+        Xs = [ca.SX.sym(f"x{k}", na) for k in range(h + 1)]
+        Us = [ca.SX.sym(f"u{k}", nu) for k in range(h)]
+        p_nom = ca.SX.sym("nom", nu)
+        p_obs = ca.SX.sym("obs", 2, (h + 1) * m)
+        p_rsq = ca.SX.sym("rsq", 1, m)
+        p_route = ca.SX.sym("route", 3)
+        half, v_max, step = _sym_model(is_vehicle, sim_cfg)
+        cov = disc_cover(half)
+        self.cover = cov
+        edge = ROAD_EDGE_Y_M - cov.radius_m
+        obj = ca.sum1(ACTION_WEIGHT[:nu] * (Us[0] - p_nom) ** 2)
+        for k in range(1, h):
+            obj += cfg.rho * ca.sumsqr(Us[k] - Xs[k][nx:])
+        g, lbg, ubg, eq = [], [], [], []
+
+        def rows(expr, lo, hi, equality=False):
+            g.append(expr)
+            lbg.append(np.broadcast_to(lo, (expr.numel(),)))
+            ubg.append(np.broadcast_to(hi, (expr.numel(),)))
+            eq.extend([equality] * expr.numel())
+
+        def discs_clear(state, ob, road):
+            for cxd, cyd in _sym_centres(is_vehicle, cov.offsets_m, state, p_route):
+                rows(((cxd - ob[0, :]) ** 2 + (cyd - ob[1, :]) ** 2 - p_rsq).T, 0.0, np.inf)
+                if road and is_vehicle:
+                    rows(cyd, -edge, edge)
+
+        z = []
+        for k in range(h + 1):
+            z.append(Xs[k])
+            if k < h:
+                z.append(Us[k])
+                nxt = step(Xs[k][:nx], Us[k])
+                rows(Xs[k + 1] - ca.vertcat(nxt, Us[k]), 0.0, 0.0, equality=True)
+            if k >= 1:
+                discs_clear(Xs[k][:nx], p_obs[:, k * m : (k + 1) * m], road=True)
+            if k < h and cfg.midpoints:
+                ob = 0.5 * (p_obs[:, k * m : (k + 1) * m] + p_obs[:, (k + 1) * m : (k + 2) * m])
+                discs_clear(0.5 * (Xs[k][:nx] + nxt), ob, road=False)
+        lbx, ubx = [], []
+        for k in range(h + 1):
+            lo, hi = np.full(na, -np.inf), np.full(na, np.inf)
+            if k >= 1:
+                lo[nx - 1], hi[nx - 1] = 0.0, v_max
+            else:
+                lo[nx:], hi[nx:] = 0.0, 0.0  # no input before the first
+            lbx.append(lo)
+            ubx.append(hi)
+            if k < h:
+                lbx.append(-np.ones(nu))
+                ubx.append(np.ones(nu))
+        self.lbx, self.ubx = np.concatenate(lbx), np.concatenate(ubx)
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        self.stride = na + nu
+        opts = {"print_level": 0, "max_iter": cfg.max_iter, "tol": 1e-8}
+        if warm:
+            opts.update({"mu_init": 1e-3})
+        nlp = {"x": ca.vertcat(*z), "p": ca.vertcat(p_nom, ca.vec(p_obs), ca.vec(p_rsq), p_route), "f": obj}
+        nlp["g"] = ca.vertcat(*g)
+        self.solver = ca.nlpsol(
+            "nmpc_staged",
+            "fatrop",
+            nlp,
+            {
+                "structure_detection": "auto",
+                "equality": eq,
+                "print_time": False,
+                "error_on_fail": False,
+                "fatrop": opts,
+            },
+        )
+        self.nu, self.nx, self.m = nu, nx, m
+
+    def point(self, p: MPCProblem, guess_u: np.ndarray, guess_x: np.ndarray, u0=None) -> tuple[np.ndarray, np.ndarray]:
+        """``(z, parameters)``, as ``_Built.point`` (``u0`` is fixed by ``bounds`` here)."""
+        h, nu = self.cfg.horizon, self.nu
+        obs, rsq = _obstacle_parameters(p, self.cfg, self.m)
+        par = np.concatenate((p.nominal[:nu], obs.reshape(-1), rsq, np.asarray(p.route, float)))
+        gu = guess_u[:, :nu]
+        stages = [(guess_x[k], gu[k - 1] if k else np.zeros(nu), gu[k] if k < h else []) for k in range(h + 1)]
+        return np.concatenate([np.concatenate(parts) for parts in stages]), par
+
+    def bounds(self, p: MPCProblem, u0=None) -> tuple[np.ndarray, np.ndarray]:
+        nx, nu = self.nx, self.nu
+        lbx, ubx = self.lbx.copy(), self.ubx.copy()
+        lbx[:nx] = ubx[:nx] = p.x0
+        if u0 is not None:
+            lbx[nx + nu : self.stride] = ubx[nx + nu : self.stride] = np.asarray(u0, float)[:nu]
+        return lbx, ubx
+
+    def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        h, nx, nu, st = self.cfg.horizon, self.nx, self.nu, self.stride
+        states = np.stack([z[k * st : k * st + nx] for k in range(h + 1)])
+        return np.stack([z[k * st + nx + nu : (k + 1) * st] for k in range(h)]), states
+
+    def solve(self, p: MPCProblem, guess_u: np.ndarray, guess_x: np.ndarray, u0=None, lam=None):
+        return _solve(self, p, guess_u, guess_x, u0, lam)
+
+
+def _solve(built, p: MPCProblem, guess_u: np.ndarray, guess_x: np.ndarray, u0, lam) -> dict:
+    """One run of ``built``'s solver from the guess (and multipliers ``lam``, from a solve of the same NLP)."""
+    z0, par = built.point(p, guess_u, guess_x, u0)
+    lbx, ubx = built.bounds(p, u0)
+    kw = {"x0": z0, "p": par, "lbx": lbx, "ubx": ubx, "lbg": built.lbg, "ubg": built.ubg}
+    if lam is not None:
+        kw["lam_g0"], kw["lam_x0"] = lam
+    t0 = time.perf_counter()
+    sol = built.solver(**kw)
+    ms = 1e3 * (time.perf_counter() - t0)
+    stats = built.solver.stats()
+    u, states = built.unpack(np.asarray(sol["x"]).ravel())
+    controls = np.zeros((built.cfg.horizon, 2))
+    controls[:, : built.nu] = u
+    return {
+        "status": str(stats.get("unified_return_status") if built.cfg.solver == "fatrop" else stats["return_status"]),
+        "success": bool(stats["success"]),
+        "objective": float(sol["f"]),
+        "controls": controls,
+        "states": states,
+        "lam": (np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()),
+        "solve_ms": ms,
+        "iterations": int(stats["iter_count"]),
+        "m": built.m,
+    }
+
+
+def _obstacle_parameters(p: MPCProblem, cfg: NMPCConfig, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The obstacle discs' centres ``(H + 1, m, 2)`` and squared sample distances ``(m,)`` for an NLP of ``m``
+    slots; unused slots hold a disc parked far off with distance 0."""
+    n_obs = p.obstacles_r.size
+    if n_obs > m:
+        raise ValueError(f"{n_obs} obstacle discs; the NMPC was built for {m} (NMPCConfig.max_obstacle_discs)")
+    obs = np.full((cfg.horizon + 1, m, 2), 1e4)
+    obs[:, :n_obs] = p.obstacles_xy[: cfg.horizon + 1]
+    rsq = np.zeros(m)
+    rsq[:n_obs] = sample_distance(p, cfg) ** 2
+    return obs, rsq
 
 
 @functools.lru_cache(maxsize=512)  # both classes, modes and start kinds at every disc count of two horizons
-def _built(is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int) -> _Built:
-    return _Built(is_vehicle, cfg, sim_cfg, fixed_first, warm, m)
+def _built(
+    is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int
+) -> _Built | _StagedBuilt:
+    kind = _StagedBuilt if cfg.solver == "fatrop" else _Built
+    return kind(is_vehicle, cfg, sim_cfg, fixed_first, warm, m)
 
 
 def disc_count(n_discs: int, cfg: NMPCConfig) -> int:

@@ -7,6 +7,7 @@ since the vectorised step computes them all).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
@@ -257,6 +258,7 @@ def bench_safety(
     nmpc_agents: int = 8,
     cvxpy_cases: int = 150,
     progress: Callable[[str], None] | None = None,
+    nmpc_solvers: tuple[str, ...] = ("ipopt",),
 ) -> dict:
     """Per-decision latency of every safety layer on the same dense states, in one run.
 
@@ -278,6 +280,9 @@ def bench_safety(
       times a robot's and half the agents are of each class, so the pooled p50 falls where the two classes
       meet (for the cold solves, which do not overlap, midway between the slowest robot solve and the fastest
       vehicle one) and moves with those few solves rather than with either class.
+    - ``nmpc_solvers``: the NMPC keys above are IPOPT's (``NMPCConfig.solver``); each further solver (``"fatrop"``)
+      times the same solves under keys ending in its name, each agent's steps solved by one solver and then the
+      next, and ``settings.nmpc_solver_agreement`` compares its cold H = 10 first actions with IPOPT's.
     """
     import numpy as np
 
@@ -356,62 +361,82 @@ def bench_safety(
     chosen = [c for c in cands if c[3]][: nmpc_agents // 2] + [c for c in cands if not c[3]][: nmpc_agents // 2]
     extra: dict = {"nmpc_iterations": {}, "nmpc_feasible_share": {}}
     by_class: dict[str, tuple[list[float], list[bool]]] = {}  # NMPC key -> (times, is vehicle)
+    first_actions: dict[str, list] = {}  # solver -> each cold H = 10 solve's (feasible, first action)
+
     # h10_no_swept_bound: the same solves with the sample distances of radii plus margin only (no
     # ``NMPCConfig.swept_bound``), so that the run itself gives the cost of that bound as a ratio.
+    # Each further solver's keys end in its name; an agent's steps are solved by each solver in turn.
     for key, horizon, bound in (("h10", 10, True), ("h10_no_swept_bound", 10, False), ("h30", 30, True)):
-        cfg = NMPCConfig(horizon=horizon, swept_bound=bound)
-        cold, warm, iters_c, iters_w, feas = [], [], [], [], []
-        cold_veh, warm_veh = [], []  # the class of each timed solve
+        for solver in nmpc_solvers:
+            sfx = "" if solver == "ipopt" else f"_{solver}"
+            by_class.setdefault(f"nmpc_{key}_cold{sfx}", ([], []))
+            by_class.setdefault(f"nmpc_{key}_warm{sfx}", ([], []))
+        iters: dict[str, list[int]] = {}
+        feas: dict[str, list[bool]] = {}
         for _, b, i, veh in chosen:
-            say(f"nmpc H={horizon} agent {b}/{i}")
-            prev = None
-            for k in range(len(states)):
-                scene, nom = scenes[k * n_scenes + b]
-                if not scene.active[i]:
-                    break
-                p = problem_for(scene, i, nom[i], cfg)
-                if key == "h10":
-                    rec, _ = solve_start(p, p.nominal, cfg, "nominal")
-                    cold.append(rec.solve_ms * 1e-3)
-                    cold_veh.append(veh)
-                    iters_c.append(rec.iterations)
-                if prev is not None and prev[0].feasible:
-                    rec, out = solve_start(p, p.nominal, cfg, "warm", warm_from=prev[1])
-                    warm.append(rec.solve_ms * 1e-3)
-                    warm_veh.append(veh)
-                    iters_w.append(rec.iterations)
-                else:
-                    rec, out = solve_start(p, p.nominal, cfg, "nominal")
-                feas.append(rec.feasible)
-                prev = (rec, out)
-        if cold:
-            lat[f"nmpc_{key}_cold"] = cold
-            extra["nmpc_iterations"][f"{key}_cold_median"] = float(np.median(iters_c))
-            by_class[f"nmpc_{key}_cold"] = (cold, cold_veh)
-        lat[f"nmpc_{key}_warm"] = warm
-        by_class[f"nmpc_{key}_warm"] = (warm, warm_veh)
-        extra["nmpc_iterations"][f"{key}_warm_median"] = float(np.median(iters_w)) if iters_w else None
-        extra["nmpc_feasible_share"][key] = float(np.mean(feas)) if feas else None
+            for solver in nmpc_solvers:
+                cfg = NMPCConfig(horizon=horizon, swept_bound=bound, solver=solver)
+                sfx = "" if solver == "ipopt" else f"_{solver}"
+                say(f"nmpc H={horizon} {solver} agent {b}/{i}")
+                prev = None
+                for k in range(len(states)):
+                    scene, nom = scenes[k * n_scenes + b]
+                    if not scene.active[i]:
+                        break
+                    p = problem_for(scene, i, nom[i], cfg)
+                    if key == "h10":
+                        rec, out = solve_start(p, p.nominal, cfg, "nominal")
+                        by_class[f"nmpc_{key}_cold{sfx}"][0].append(rec.solve_ms * 1e-3)
+                        by_class[f"nmpc_{key}_cold{sfx}"][1].append(veh)
+                        iters.setdefault(f"{key}_cold{sfx}", []).append(rec.iterations)
+                        first_actions.setdefault(solver, []).append((rec.feasible, out["controls"][0]))
+                    if prev is not None and prev[0].feasible:
+                        rec, out = solve_start(p, p.nominal, cfg, "warm", warm_from=prev[1])
+                        by_class[f"nmpc_{key}_warm{sfx}"][0].append(rec.solve_ms * 1e-3)
+                        by_class[f"nmpc_{key}_warm{sfx}"][1].append(veh)
+                        iters.setdefault(f"{key}_warm{sfx}", []).append(rec.iterations)
+                    else:
+                        rec, out = solve_start(p, p.nominal, cfg, "nominal")
+                    feas.setdefault(f"{key}{sfx}", []).append(rec.feasible)
+                    prev = (rec, out)
+        for name, its in iters.items():
+            extra["nmpc_iterations"][f"{name}_median"] = float(np.median(its))
+        for name, fs in feas.items():
+            extra["nmpc_feasible_share"][name] = float(np.mean(fs))
     say("nmpc multi-start")
-    cfg = NMPCConfig(horizon=10)
-    multi, multi_veh = [], []
     cbf_start = CBFFilter()  # the CBF action as a start (not timed): one OSQP set-up for all
+    for solver in nmpc_solvers:
+        by_class.setdefault("nmpc_multistart" if solver == "ipopt" else f"nmpc_multistart_{solver}", ([], []))
     for _, b, i, veh in chosen:
         for k in range(0, len(states), 3):
             scene, nom = scenes[k * n_scenes + b]
             if not scene.active[i]:
                 break
+            cfg = NMPCConfig(horizon=10)
             p = problem_for(scene, i, nom[i], cfg)
             cbf_a = cbf_start.filter(scene, i, nom[i]).action
             obs_k, nom_k = states[k][1], states[k][2]
             d_a = correct(model, obs_k[b : b + 1, i : i + 1], nom_k[b : b + 1, i : i + 1], mask[i : i + 1])
             starts = default_starts(p, cfg, {"dmps": d_a.corrected[0, 0].double().numpy(), "cbf": cbf_a})
-            t0 = time.perf_counter()
-            solve_multistart(p, cfg, starts)
-            multi.append(time.perf_counter() - t0)
-            multi_veh.append(veh)
-    lat["nmpc_multistart"] = multi
-    by_class["nmpc_multistart"] = (multi, multi_veh)
+            for solver in nmpc_solvers:
+                key = "nmpc_multistart" if solver == "ipopt" else f"nmpc_multistart_{solver}"
+                t0 = time.perf_counter()
+                solve_multistart(p, dataclasses.replace(cfg, solver=solver), starts)
+                by_class[key][0].append(time.perf_counter() - t0)
+                by_class[key][1].append(veh)
+    for key, (times, _) in by_class.items():
+        lat[key] = times
+    if len(nmpc_solvers) > 1:
+        # The solvers' cold H = 10 first actions, solve by solve, where both found a feasible solution.
+        ref = first_actions[nmpc_solvers[0]]
+        for solver in nmpc_solvers[1:]:
+            both = [(a, b) for (fa, a), (fb, b) in zip(ref, first_actions[solver], strict=True) if fa and fb]
+            extra.setdefault("nmpc_solver_agreement", {})[solver] = {
+                "solves": len(ref),
+                "both_feasible": len(both),
+                "feasible_differs": sum(fa != fb for (fa, _), (fb, _) in zip(ref, first_actions[solver], strict=True)),
+                "max_first_action_diff": max((float(np.abs(a - b).max()) for a, b in both), default=None),
+            }
     # per class as well (docstring: the pooled median lies where the classes meet)
     for key, (times, veh) in by_class.items():
         for name, want in (("vehicle", True), ("robot", False)):

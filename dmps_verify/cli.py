@@ -343,11 +343,23 @@ def _c_stdout_to_stderr():
 
 
 def _bench_safety(args) -> int:
+    from controllers.nmpc import SOLVERS
     from dmps_verify.bench import bench_safety
 
+    solvers = tuple(x.strip() for x in args.nmpc_solver.split(",") if x.strip())
+    valid = all(x in SOLVERS for x in solvers) and len(set(solvers)) == len(solvers)
+    if not (valid and solvers and solvers[0] == "ipopt"):
+        err_console.print(f"[red]--nmpc-solver takes ipopt first, then any of {', '.join(SOLVERS[1:])}[/red]")
+        return 2
     say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
     with _c_stdout_to_stderr():
-        res = bench_safety(n_scenes=args.scenes, steps=args.steps, nmpc_agents=args.nmpc_agents, progress=say)
+        res = bench_safety(
+            n_scenes=args.scenes,
+            steps=args.steps,
+            nmpc_agents=args.nmpc_agents,
+            progress=say,
+            nmpc_solvers=solvers,
+        )
     if args.json:
         print(json.dumps(res))
         return 0
@@ -933,6 +945,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--scenes", type=int, default=2, help="bench safety: dense scenes")
     s.add_argument("--nmpc-agents", type=int, default=8, help="bench safety: agents the NMPC is timed on")
+    s.add_argument(
+        "--nmpc-solver",
+        default="ipopt",
+        help="bench safety: NMPC solvers, comma-separated, ipopt first (ipopt,fatrop: Fatrop on the same solves too)",
+    )
     s.add_argument(
         "--shipped-latent",
         type=int,

@@ -19,7 +19,8 @@ KEYS = (
 
 
 def test_bench_safety_json(capfd):
-    rc = main(["bench", "safety", "--json", "--scenes", "1", "--steps", "2", "--nmpc-agents", "2"])
+    args = ["bench", "safety", "--json", "--scenes", "1", "--steps", "2", "--nmpc-agents", "2"]
+    rc = main([*args, "--nmpc-solver", "ipopt,fatrop"])
     assert rc == 0
     out = capfd.readouterr().out  # native libraries' prints must not reach stdout
     res = json.loads(out)
@@ -31,3 +32,12 @@ def test_bench_safety_json(capfd):
     assert [a["vehicle"] for a in res["settings"]["nmpc_agents"]] == [True, False]
     for key in (k for k in KEYS if k.startswith("nmpc_")):
         assert res[f"{key}_vehicle"]["n"] + res[f"{key}_robot"]["n"] == res[key]["n"]
+        # Fatrop times the same solves under its own keys
+        assert res[f"{key}_fatrop"]["n"] == res[key]["n"]
+        assert res[f"{key}_fatrop_vehicle"]["n"] == res[f"{key}_vehicle"]["n"]
+    agree = res["settings"]["nmpc_solver_agreement"]["fatrop"]
+    assert agree["solves"] == res["nmpc_h10_cold"]["n"] and agree["feasible_differs"] == 0
+    assert agree["max_first_action_diff"] < 1e-3
+    assert res["settings"]["nmpc_feasible_share"]["h10_fatrop"] == res["settings"]["nmpc_feasible_share"]["h10"]
+    for bad in ("fatrop", "ipopt,bogus", "ipopt,ipopt", ""):
+        assert main([*args, "--nmpc-solver", bad]) == 2

@@ -13,6 +13,7 @@ from controllers.nmpc import (
     NMPCConfig,
     _built,
     _states_of,
+    _sym_model,
     default_starts,
     disc_count,
     problem_from_scene,
@@ -38,7 +39,8 @@ def head_on_case(gap_m: float):
     return scene
 
 
-def test_head_on_first_action_matches_hand_optimum():
+@pytest.mark.parametrize("solver", ["ipopt", "fatrop"])
+def test_head_on_first_action_matches_hand_optimum(solver):
     """With rho = 0 only u_0 is penalised, so u_0* is the largest acceleration (nominal +1) after which
     full braking (-1 m/s^2) still stops short. Robot discs: 2 of r = hypot(0.175, 0.3) = 0.34731 at
     +-0.175 m; the facing discs are 0.35 m closer than the centres, so the centres must stay
@@ -49,7 +51,7 @@ def test_head_on_first_action_matches_hand_optimum():
     a last partial one from f = v1 - 0.5 to 0 (distance 0.05 f). So
     s_stop = 0.05 + 0.005 a + 0.5 (0.25 + 0.1 a) + 0.05 (0.1 a) = 0.175 + 0.06 a = 0.2  ->  a* = 5 / 12."""
     r = disc_cover((0.35, 0.3)).radius_m
-    cfg = NMPCConfig(horizon=10, rho=0.0, margin_m=0.05)
+    cfg = NMPCConfig(horizon=10, rho=0.0, margin_m=0.05, solver=solver)
     gap = 0.35 + 2 * r + cfg.margin_m + 0.2
     scene = head_on_case(gap)
     pred = cv_prediction(scene, np.array([1]), cfg.horizon)
@@ -121,6 +123,97 @@ def test_an_nlp_of_the_problems_own_disc_count_solves_the_padded_problem():
             np.testing.assert_allclose(padded["controls"], out["controls"], atol=1e-5)
             compared += 1
     assert compared >= 3
+
+
+def test_fatrop_solves_the_same_nlp_as_ipopt():
+    """The stage-ordered NLP Fatrop takes (``_StagedBuilt``) has IPOPT's optimum: cold, warm from the previous
+    step's solution, and with the first action fixed, for both classes on dense-traffic problems. After full
+    braking the optimum holds the later inputs at their bound -1 with no curvature across it, so both interior
+    points stop short of it by different amounts (7e-4 in u, 3 mm in x, objectives 3e-8 apart, Fatrop's lower):
+    there only the first action and the objective are compared."""
+    with pytest.raises(ValueError, match="solver"):
+        NMPCConfig(solver="snopt")
+    ipopt, fatrop = NMPCConfig(horizon=10), NMPCConfig(horizon=10, solver="fatrop")
+    compared = {True: 0, False: 0}
+    for seed in (3, 8):
+        scene0, nominal0 = dense_state(seed, 59)
+        scene, nominal = dense_state(seed, 60)
+        for i in np.nonzero(scene.active & scene0.active)[0][:8]:
+            i = int(i)
+            runs = []
+            for cfg in (ipopt, fatrop):
+                nb = scene0.neighbours(i, 25.0, 4)
+                p0 = problem_from_scene(scene0, i, nominal0[i], cv_prediction(scene0, nb, cfg.horizon))
+                nb = scene.neighbours(i, 25.0, 4)
+                p = problem_from_scene(scene, i, nominal[i], cv_prediction(scene, nb, cfg.horizon))
+                _, before = solve_start(p0, p0.nominal, cfg, "nominal")
+                cold = solve_start(p, p.nominal, cfg, "nominal")
+                warm = solve_start(p, p.nominal, cfg, "warm", warm_from=before)
+                brake = solve_start(p, p.nominal, cfg, "brake", u0=np.array([-1.0, 0.0]))
+                runs.append((cold, warm, brake))
+            for kind, (ri, oi), (rf, of) in zip(("cold", "warm", "brake"), runs[0], runs[1], strict=True):
+                assert rf.feasible == ri.feasible, (seed, i, kind)
+                if ri.feasible:
+                    np.testing.assert_allclose(of["controls"][0], oi["controls"][0], atol=1e-4)
+                    assert rf.objective == pytest.approx(ri.objective, rel=1e-5, abs=1e-7)  # tol 1e-8 on KKT
+                    if kind != "brake":
+                        np.testing.assert_allclose(of["states"], oi["states"], atol=1e-3)
+            compared[bool(scene.is_vehicle[i])] += runs[0][0][0].feasible
+    assert min(compared.values()) >= 2, compared
+
+
+@pytest.mark.parametrize("fixed_first", [False, True])
+def test_the_staged_nlp_has_the_same_rows_as_ipopts(fixed_first):
+    """At any point on the model's trajectories the two NLP layouts give the same objective and the same
+    inequality rows (disc pairs at every step and midpoint, road edges), up to their order."""
+    scene, nominal = dense_state(3, 60)
+    rng = np.random.default_rng(0)
+    kinds = {True: 0, False: 0}
+    for i in np.nonzero(scene.active)[0]:
+        i = int(i)
+        veh = bool(scene.is_vehicle[i])
+        p = problem_from_scene(scene, i, nominal[i], cv_prediction(scene, scene.neighbours(i, 25.0, 4), 10))
+        if kinds[veh] == 2 or p.obstacles_r.size == 0:
+            continue
+        kinds[veh] += 1
+        m = disc_count(p.obstacles_r.size, NMPCConfig())
+        a = _built(veh, NMPCConfig(), p.sim_cfg, fixed_first, False, m)
+        b = _built(veh, NMPCConfig(solver="fatrop"), p.sim_cfg, fixed_first, False, m)
+        step = _sym_model(veh, p.sim_cfg)[2]
+        for _ in range(3):
+            u = rng.uniform(-1, 1, (10, 2))
+            x = [p.x0]  # the NLP's own model, without the simulator's speed clamp
+            for k in range(10):
+                x.append(np.asarray(step(x[-1], u[k, : 2 if veh else 1])).ravel())
+            x = np.array(x)
+            u0 = u[0] if fixed_first else None
+            values = []
+            for built in (a, b):
+                z, par = built.point(p, u, x, u0)
+                g = np.asarray(built.solver.get_function("nlp_g")(z, par)).ravel()
+                f = float(built.solver.get_function("nlp_f")(z, par))
+                ineq = built.lbg < built.ubg
+                assert np.abs(g[~ineq]).max() < 1e-9  # dynamics, initial state, fixed first action
+                groups = {}
+                for lo, hi, v in zip(built.lbg[ineq], built.ubg[ineq], g[ineq], strict=True):
+                    groups.setdefault((lo, hi), []).append(v)
+                values.append((f, {k: np.sort(v) for k, v in groups.items()}))
+            (fa, ga), (fb, gb) = values
+            assert fb == pytest.approx(fa, rel=1e-12, abs=1e-15)
+            assert ga.keys() == gb.keys() and len(ga) == (2 if veh else 1)
+            for key in ga:
+                np.testing.assert_allclose(gb[key], ga[key], rtol=0, atol=1e-8)
+        # the same variable bounds: inputs in [-1, 1] and speeds after the first in [0, v_max]; the staged
+        # layout also fixes the initial state and its "previous input" (and, with fixed_first, u_0) by bounds
+        lb, ub = b.bounds(p, u0)
+        for ipopt_side, staged_side in ((a.lbx, lb), (a.ubx, ub)):
+            ua, xa = a.unpack(ipopt_side)
+            ub_, xb = b.unpack(staged_side)
+            np.testing.assert_array_equal(xb[1:], xa[1:])
+            np.testing.assert_array_equal(xb[0], p.x0)
+            np.testing.assert_array_equal(ub_[1:], ua[1:])
+            np.testing.assert_array_equal(ub_[0], u0[: b.nu] if fixed_first else ua[0])
+    assert kinds == {True: 2, False: 2}
 
 
 def test_fixed_first_action_mode():
