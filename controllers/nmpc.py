@@ -16,7 +16,8 @@ trajectories. Obstacles are the disc covers (controllers/scene.py) of the other 
 predicted poses (constant velocity or replayed). Each problem is built once per (class, H, mode,
 obstacle-disc count) and re-solved with new parameters. Multi-start (``solve_multistart``) runs IPOPT from several
 initial guesses; the best feasible solution, re-checked independently against the exact model
-and then with FCL on exact boxes, is the MPC-optimal safe action.
+and then with FCL on exact boxes, is the MPC-optimal safe action. IPOPT is the reference solver;
+``NMPCConfig.solver = "fatrop"`` solves the same NLP, laid out stage by stage, with Fatrop (``_StagedBuilt``).
 """
 
 from __future__ import annotations

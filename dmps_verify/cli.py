@@ -651,7 +651,10 @@ def _one_campaign(config, base, choice, out: Path, label: str, backend=None):
         if config.objective == "divergence":
             nmpc_task = bar.add_task("NMPC at critical states", total=None)
             scorer = divergence_scorer(
-                choice.controller, config.states_per_episode, lambda n: bar.update(nmpc_task, completed=n)
+                choice.controller,
+                config.states_per_episode,
+                lambda n: bar.update(nmpc_task, completed=n),
+                config.nmpc_solver,
             )
         try:
             summary = run_campaign(config, base, choice.controller, choice.cfg, out, progress, backend, scorer)
@@ -693,6 +696,7 @@ def cmd_falsify(args) -> int:
             code=campaign_fingerprint(),
             objective=args.objective,
             states_per_episode=args.states_per_episode,
+            nmpc_solver=args.nmpc_solver,
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -754,8 +758,10 @@ def _falsify(args, config, base, choice, out: Path, backend) -> int:
         f"wrote {out / 'summary.json'}, {out / 'evals.json'}, {out / 'campaign.png'}, {out / 'campaign.sqlite'}"
     )
     if args.divergence_episodes:
+        from controllers.nmpc import NMPCConfig
         from dmps_verify.falsify import divergence_stage
 
+        div_nmpc = NMPCConfig(solver=args.nmpc_solver)
         with _progress_bar() as bar:
             task = bar.add_task("divergence: critical states", total=args.divergence_states)
             div = divergence_stage(
@@ -766,6 +772,7 @@ def _falsify(args, config, base, choice, out: Path, backend) -> int:
                 args.divergence_states,
                 out / "divergence",
                 lambda n: bar.update(task, completed=n),
+                div_nmpc,
             )
         console.print(
             f"divergence over {div['mpc_feasible']} MPC-feasible states of {len(div['episodes'])} episodes: "
@@ -901,6 +908,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--states-per-episode", type=int, default=2, help="with --objective divergence: NMPC solves per episode"
+    )
+    s.add_argument(
+        "--nmpc-solver",
+        choices=("ipopt", "fatrop"),
+        default="ipopt",
+        help="the NMPC's solver for the divergence objective and stage (IPOPT is the reference; Fatrop solves the "
+        "same NLP, docs/BENCHMARKS.md)",
     )
     s.add_argument("--workers", type=int, default=2, help="with --backend ray: actors, one chunk of a batch each")
     s.add_argument("--worker-threads", type=int, default=1, help="with --backend ray: torch threads per actor")

@@ -374,13 +374,19 @@ def pick_states(crit: list, pre: list, quota: int) -> list:
 
 
 def sweep(
-    scenarios: list, labels: list[int], policy, max_states: int, progress=None, recordings: list | None = None
+    scenarios: list,
+    labels: list[int],
+    policy,
+    max_states: int,
+    progress=None,
+    recordings: list | None = None,
+    nmpc: NMPCConfig = NMPCConfig(),
 ) -> tuple[list[dict], list[dict]]:
     """The sweep rows over the critical states of each scenario's episode (``max_states`` in all, an
     equal quota per episode), and per episode the counts of states found and the digest of the trace they
     were found on (``Recording.trace_sha256``). ``labels`` name the episodes in the rows; ``progress`` is called
     with the number of rows so far. ``recordings``: the episodes already recorded (``record_episodes``);
-    without them each is recorded alone."""
+    without them each is recorded alone. ``nmpc``: the NMPC's settings (``compare_state``)."""
     rows, found = [], []
     quota = max(1, -(-max_states // max(len(scenarios), 1)))
     for k, (label, scen) in enumerate(zip(labels, scenarios, strict=True)):
@@ -392,7 +398,7 @@ def sweep(
             if len(rows) >= max_states:
                 break
             source = "pre-collision" if (t, i) in pre_set else "critical"
-            rows.append(sweep_row(label, compare_state(rec, policy, t, i), source))
+            rows.append(sweep_row(label, compare_state(rec, policy, t, i, nmpc), source))
             if progress:
                 progress(len(rows))
         found.append({"critical": len(crit), "pre_collision": len(pre), "trace_sha256": rec.trace_sha256()})

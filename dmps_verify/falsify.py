@@ -170,7 +170,7 @@ def replay(path: str | Path, choice: ControllerChoice) -> dict:
 
 
 def divergence_stage(
-    rows: list[EvalRow], space, policy, episodes: int, max_states: int, out: str | Path, progress=None
+    rows: list[EvalRow], space, policy, episodes: int, max_states: int, out: str | Path, progress=None, nmpc=None
 ) -> dict:
     """The second stage of the divergence search (DESIGN.md section 9): the campaign's cheap rollouts
     ranked the episodes by weighted robustness; over the ``episodes`` most critical of them, the
@@ -185,7 +185,7 @@ def divergence_stage(
     ranked = sorted((r for r in rows if r.valid), key=lambda r: (r.weighted, r.idx))[:episodes]
     scenarios = [space.scenario(np.asarray(r.point)) for r in ranked]
     labels = [r.idx for r in ranked]
-    states, found = cmp.sweep(scenarios, labels, policy, max_states, progress)
+    states, found = cmp.sweep(scenarios, labels, policy, max_states, progress, nmpc=nmpc or cmp.NMPCConfig())
     out = Path(out)
     summary = cmp.write_sweep(states, out)
     feasible = [s for s in states if s["safe_mpc"]]
@@ -214,12 +214,15 @@ def _identical(found: dict, campaign_sha256: str | None) -> dict:
     return out
 
 
-def divergence_scorer(policy, states_per_episode: int, progress: Callable[[int], None] | None = None):
+def divergence_scorer(
+    policy, states_per_episode: int, progress: Callable[[int], None] | None = None, nmpc_solver: str = "ipopt"
+):
     """The divergence objective of a campaign (``falsification.campaign.Scorer``), two-stage as DESIGN.md
     section 9 says: each episode is recorded again under ``policy`` (its observations and nominal actions),
     its critical and pre-collision states found (``dmps_verify.compare``), and the NMPC solved at
     ``states_per_episode`` of them only. An episode scores the largest ||a_d - a*|| over its states where the
-    MPC finds a safe action, 0 when it has none; ``progress`` gets the states compared so far.
+    MPC finds a safe action, 0 when it has none; ``progress`` gets the states compared so far; ``nmpc_solver``
+    is ``NMPCConfig.solver``.
 
     The generation's episodes are recorded as one batch laid out as the local backend's rollout, so that their
     states lie on the very traces FCL confirmed: a batch of one can round the policy's matrix products
@@ -230,12 +233,13 @@ def divergence_scorer(policy, states_per_episode: int, progress: Callable[[int],
     from dmps_verify import compare as cmp
 
     done = [0]
+    nmpc = cmp.NMPCConfig(solver=nmpc_solver)
 
     def score(scenarios: list[Scenario], records: list) -> list[tuple[float, list[dict]]]:
         out = []
         recordings = cmp.record_episodes(scenarios, policy) if scenarios else []
         for scen, rec, record in zip(scenarios, recordings, records, strict=True):
-            rows, found = cmp.sweep([scen], [0], policy, states_per_episode, recordings=[rec])
+            rows, found = cmp.sweep([scen], [0], policy, states_per_episode, recordings=[rec], nmpc=nmpc)
             same = found[0]["trace_sha256"] == record.trace_sha256()
             for r in rows:
                 r.pop("episode")

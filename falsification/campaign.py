@@ -80,6 +80,8 @@ class CampaignConfig:
     states_per_episode: int = 2
     """Divergence objective: the critical states compared with the NMPC per episode (up to half of them
     pre-collision states)."""
+    nmpc_solver: str = "ipopt"
+    """Divergence objective: the NMPC's solver (``controllers.nmpc.NMPCConfig.solver``)."""
 
     def __post_init__(self):
         if self.budget < 1:
@@ -92,6 +94,11 @@ class CampaignConfig:
             raise ValueError(f"CampaignConfig.objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
         if self.states_per_episode < 1:
             raise ValueError(f"CampaignConfig.states_per_episode must be >= 1, got {self.states_per_episode}")
+        if self.nmpc_solver != "ipopt":
+            from controllers.nmpc import SOLVERS
+
+            if self.nmpc_solver not in SOLVERS:
+                raise ValueError(f"CampaignConfig.nmpc_solver must be one of {SOLVERS}, got {self.nmpc_solver!r}")
 
     def space(self, base: Scenario, cfg: SimConfig) -> SpawnSpace:
         """The search space this campaign samples."""
@@ -115,6 +122,8 @@ class CampaignConfig:
         if self.objective == "robustness":  # the first objective; states_per_episode means nothing to it
             d.pop("objective")
             d.pop("states_per_episode")
+        if self.objective == "robustness" or self.nmpc_solver == "ipopt":  # added later, as search_speeds
+            d.pop("nmpc_solver")
         d["base_scenario"] = base.to_json()
         return d
 

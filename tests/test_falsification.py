@@ -366,6 +366,14 @@ def test_divergence_stage_compares_the_least_robust_episodes(tmp_path):
     assert len(lines) == 3 and all(line.startswith(f"{least.idx},") for line in lines[1:])
     assert all(f["dmps_to_mpc"] >= 0.0 for f in s["farthest"])
     assert json.loads((tmp_path / "div" / "sweep_summary.json").read_text())["episodes"][0]["eval_idx"] == least.idx
+    # The same states through Fatrop: the same verdicts, the MPC's action to the solvers' tolerance
+    from controllers.nmpc import NMPCConfig
+
+    f = divergence_stage(rows, space, policy, 1, 2, tmp_path / "div_fatrop", nmpc=NMPCConfig(solver="fatrop"))
+    assert f["classification"] == s["classification"] and f["mpc_feasible"] == s["mpc_feasible"]
+    for a, b in zip(f["farthest"], s["farthest"], strict=True):
+        assert (a["t_s"], a["agent"]) == (b["t_s"], b["agent"])
+        assert a["dmps_to_mpc"] == pytest.approx(b["dmps_to_mpc"], abs=1e-3)
 
 
 def test_cli_divergence_needs_a_dmps_policy(tmp_path, capsys):
@@ -639,8 +647,11 @@ def test_the_divergence_scorer_takes_the_largest_feasible_state(monkeypatch):
     def record_episodes(scens, policy):
         return [f"recording-{s}" for s in scens]
 
-    def sweep(scens, labels, policy, max_states, progress=None, recordings=None):
+    solvers = []
+
+    def sweep(scens, labels, policy, max_states, progress=None, recordings=None, nmpc=None):
         assert max_states == 3 and recordings == [f"recording-{scens[0]}"]
+        solvers.append(nmpc.solver)
         rows = [{"episode": labels[0], **r} for r in canned[scens[0]]]
         return rows, [{"critical": 1, "pre_collision": 0, "trace_sha256": f"sha-{scens[0]}"}]
 
@@ -652,6 +663,27 @@ def test_the_divergence_scorer_takes_the_largest_feasible_state(monkeypatch):
     assert [v for v, _ in out] == [0.5, 0.0, 0.0]  # the MPC-infeasible states never count
     assert out[0][1] == [{**r, "trace_identical": True} for r in canned["a"]] and seen == [3, 4, 4]
     assert out[1][1] == [{**canned["b"][0], "trace_identical": False}]
+    assert solvers == ["ipopt"] * 3
+    divergence_scorer(None, 3, nmpc_solver="fatrop")(["a"], [Record("a")])
+    assert solvers[-1] == "fatrop"
+
+
+def test_the_nmpc_solver_is_part_of_a_divergence_campaigns_identity(tmp_path):
+    """Left out at its default (older campaigns resume) and for the robustness objective, which runs no NMPC."""
+    assert "nmpc_solver" not in _config(objective="divergence").identity(BASE)
+    assert "nmpc_solver" not in _config(nmpc_solver="fatrop").identity(BASE)
+    assert _config(objective="divergence", nmpc_solver="fatrop").identity(BASE)["nmpc_solver"] == "fatrop"
+    with pytest.raises(ValueError, match="nmpc_solver"):
+        _config(nmpc_solver="snopt")
+
+    def scorer(scens, records):
+        return [(0.0, []) for _ in scens]
+
+    fatrop = _config(budget=4, objective="divergence", nmpc_solver="fatrop")
+    summary = run_campaign(fatrop, BASE, scripted, CFG, tmp_path, scorer=scorer)
+    assert summary["config"]["nmpc_solver"] == "fatrop"
+    with pytest.raises(CampaignError, match="nmpc_solver"):
+        run_campaign(_config(budget=8, objective="divergence"), BASE, scripted, CFG, tmp_path, scorer=scorer)
 
 
 def test_an_older_campaign_database_gains_the_divergence_columns(tmp_path):
