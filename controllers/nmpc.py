@@ -22,6 +22,7 @@ and then with FCL on exact boxes, is the MPC-optimal safe action. IPOPT is the r
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -37,7 +38,7 @@ from sim.dynamics import path_step, vehicle_step
 from sim.fcl_check import check_trajectory
 from sim.map import ROAD_EDGE_Y_M
 
-SOLVERS = ("ipopt", "fatrop")
+SOLVERS = ("ipopt", "fatrop", "ipopt+fatrop")
 
 
 @dataclass(frozen=True)
@@ -67,7 +68,11 @@ class NMPCConfig:
     seed: int = 0
     solver: str = "ipopt"
     """``"ipopt"`` (the reference: IPOPT with MUMPS) or ``"fatrop"``: the same NLP in stage order, solved by
-    Fatrop's interior point, whose Riccati recursion exploits the horizon's structure (``_StagedBuilt``)."""
+    Fatrop's interior point, whose Riccati recursion exploits the horizon's structure (``_StagedBuilt``).
+    ``"ipopt+fatrop"``: a multi-start (``solve_multistart``, hence ``safe_continuation``) runs every start
+    through both, so that a safe solution either finds counts; a single start (``solve_start``) uses IPOPT.
+    Each solver's feasible answers are re-checked by the exact model, but an infeasible one proves nothing,
+    and IPOPT and Fatrop miss different ones (docs/RESULTS.md)."""
 
     @property
     def instants_per_step(self) -> int:
@@ -664,7 +669,7 @@ def _obstacle_parameters(p: MPCProblem, cfg: NMPCConfig, m: int) -> tuple[np.nda
 def _built(
     is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int
 ) -> _Built | _StagedBuilt:
-    kind = _StagedBuilt if cfg.solver == "fatrop" else _Built
+    kind = _StagedBuilt if cfg.solver == "fatrop" else _Built  # "ipopt+fatrop": IPOPT for one start
     return kind(is_vehicle, cfg, sim_cfg, fixed_first, warm, m)
 
 
@@ -745,14 +750,19 @@ def default_starts(p: MPCProblem, cfg: NMPCConfig, extra: dict[str, np.ndarray] 
 def solve_multistart(
     p: MPCProblem, cfg: NMPCConfig = NMPCConfig(), starts: dict | None = None, u0=None, fcl: bool = True
 ) -> MPCResult:
-    """Every start, then the best feasible one, re-checked with FCL (module doc)."""
+    """Every start (through each solver of ``cfg.solver``), then the best feasible one, re-checked with FCL
+    (module doc). With two solvers a start's records are named ``start:solver``."""
     starts = starts if starts is not None else default_starts(p, cfg)
+    solvers = cfg.solver.split("+")
     t0 = time.perf_counter()
     recs, outs = [], []
     for name, guess in starts.items():
-        rec, out = solve_start(p, np.clip(np.asarray(guess, float), -1, 1), cfg, name, u0=u0)
-        recs.append(rec)
-        outs.append(out)
+        for solver in solvers:
+            one = cfg if len(solvers) == 1 else dataclasses.replace(cfg, solver=solver)
+            label = name if len(solvers) == 1 else f"{name}:{solver}"
+            rec, out = solve_start(p, np.clip(np.asarray(guess, float), -1, 1), one, label, u0=u0)
+            recs.append(rec)
+            outs.append(out)
     total_ms = 1e3 * (time.perf_counter() - t0)
     feas = [k for k, r in enumerate(recs) if r.feasible]
     if not feas:

@@ -347,9 +347,10 @@ def _bench_safety(args) -> int:
     from dmps_verify.bench import bench_safety
 
     solvers = tuple(x.strip() for x in args.nmpc_solver.split(",") if x.strip())
-    valid = all(x in SOLVERS for x in solvers) and len(set(solvers)) == len(solvers)
+    valid = all(x in SOLVERS and "+" not in x for x in solvers) and len(set(solvers)) == len(solvers)
     if not (valid and solvers and solvers[0] == "ipopt"):
-        err_console.print(f"[red]--nmpc-solver takes ipopt first, then any of {', '.join(SOLVERS[1:])}[/red]")
+        others = ", ".join(x for x in SOLVERS[1:] if "+" not in x)
+        err_console.print(f"[red]--nmpc-solver takes ipopt first, then any of {others}[/red]")
         return 2
     say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
     with _c_stdout_to_stderr():
@@ -911,10 +912,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--nmpc-solver",
-        choices=("ipopt", "fatrop"),
+        choices=("ipopt", "fatrop", "ipopt+fatrop"),
         default="ipopt",
         help="the NMPC's solver for the divergence objective and stage (IPOPT is the reference; Fatrop solves the "
-        "same NLP, docs/BENCHMARKS.md)",
+        "same NLP, docs/BENCHMARKS.md; ipopt+fatrop runs every start through both)",
     )
     s.add_argument("--workers", type=int, default=2, help="with --backend ray: actors, one chunk of a batch each")
     s.add_argument("--worker-threads", type=int, default=1, help="with --backend ray: torch threads per actor")

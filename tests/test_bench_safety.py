@@ -39,5 +39,5 @@ def test_bench_safety_json(capfd):
     assert agree["solves"] == res["nmpc_h10_cold"]["n"] and agree["feasible_differs"] == 0
     assert agree["max_first_action_diff"] < 1e-3
     assert res["settings"]["nmpc_feasible_share"]["h10_fatrop"] == res["settings"]["nmpc_feasible_share"]["h10"]
-    for bad in ("fatrop", "ipopt,bogus", "ipopt,ipopt", ""):
+    for bad in ("fatrop", "ipopt,bogus", "ipopt,ipopt", "", "ipopt,ipopt+fatrop"):
         assert main([*args, "--nmpc-solver", bad]) == 2

@@ -216,6 +216,23 @@ def test_the_staged_nlp_has_the_same_rows_as_ipopts(fixed_first):
     assert kinds == {True: 2, False: 2}
 
 
+def test_a_multistart_through_both_solvers_keeps_the_best_of_either():
+    scene, nominal = dense_state(8, 60)
+    both, checked = NMPCConfig(solver="ipopt+fatrop"), 0
+    for i in np.nonzero(scene.active)[0][:6]:
+        i = int(i)
+        p = problem_from_scene(scene, i, nominal[i], cv_prediction(scene, scene.neighbours(i, 25.0, 4), 10))
+        starts = default_starts(p, both)
+        res = solve_multistart(p, both, starts, fcl=False)
+        assert [s.name for s in res.starts] == [f"{n}:{sv}" for n in starts for sv in ("ipopt", "fatrop")]
+        alone = [solve_multistart(p, NMPCConfig(solver=sv), starts, fcl=False) for sv in ("ipopt", "fatrop")]
+        assert res.feasible == any(r.feasible for r in alone)
+        if res.feasible:
+            assert res.objective == min(r.objective for r in alone if r.feasible)
+            checked += 1
+    assert checked >= 3
+
+
 def test_fixed_first_action_mode():
     """After full acceleration the robot of the head-on case cannot stop in time; after braking it can."""
     r = disc_cover((0.35, 0.3)).radius_m

@@ -1,6 +1,6 @@
 """The scripts that choose, copy and time the iterates to ship (take_iterate.py, failed_runs.py, matrix_times.py),
-the delay breakdown behind docs/RESULTS.md (delay_breakdown.py), and the comparison of two divergence runs
-(divergence_rerun_diff.py)."""
+the delay breakdown behind docs/RESULTS.md (delay_breakdown.py), the comparison of two divergence runs
+(divergence_rerun_diff.py), and where IPOPT and Fatrop disagree on a state (solver_disagreement.py)."""
 
 import importlib.util
 import json
@@ -287,3 +287,21 @@ def test_divergence_rerun_diff_reports_traces_moved_states_and_unsafe_episodes(t
     assert "eval 0 ('pre-collision', 0) (t 9.0 agent 3): no safe action -> wrong direction" in out
     assert "eval 1 ('critical', 1) (t 7.0 agent 3 -> t 7.1 agent 3)" in out
     assert "old 1 [2], new 2 [0, 2]" in out and "only old [], only new [0]" in out
+
+
+def test_solver_disagreement_shows_a_safe_continuation_ipopt_misses():
+    """Seed 0's uniform divergence campaign, eval 97 at 10.2 s, agent 5 (a vehicle): every start of IPOPT's
+    continuation after DMPS's action ends in local infeasibility, while Fatrop's brake-after start returns a
+    solution that the exact model and FCL both pass (docs/RESULTS.md)."""
+    ce = ROOT / "docs/results/falsify/uniform-divergence/counterexamples/ce_000097.json"
+    done = script("solver_disagreement.py", str(ROOT / "dmps_verify/models/dmps/seed0"), f"{ce}:10.2:5")
+    assert done.returncode == 0, done.stderr
+    (line,) = [s for s in done.stdout.splitlines() if s.startswith("{")]
+    rep = json.loads(line)
+    assert rep["vehicle"] and rep["trace_identical"]
+    ipopt, fatrop = rep["ipopt"]["after_dmps"], rep["fatrop"]["after_dmps"]
+    assert not ipopt["feasible"] and all(s[0] == "Infeasible_Problem_Detected" for s in ipopt["starts"].values())
+    assert fatrop["feasible"] and fatrop["fcl_clean"] and fatrop["starts"]["brake_after"][1:] == [True, 0.0]
+    # Both solvers find the same MPC optimum there, and neither a continuation after the nominal action.
+    assert rep["ipopt"]["mpc"]["objective"] == pytest.approx(rep["fatrop"]["mpc"]["objective"], abs=1e-6)
+    assert not rep["ipopt"]["after_nominal"]["feasible"] and not rep["fatrop"]["after_nominal"]["feasible"]
