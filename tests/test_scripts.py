@@ -289,7 +289,6 @@ def test_divergence_rerun_diff_reports_traces_moved_states_and_unsafe_episodes(t
     assert "old 1 [2], new 2 [0, 2]" in out and "only old [], only new [0]" in out
 
 
-@pytest.mark.slow  # records the episode at its campaign's batch layout (16 episodes), then 6 multi-starts a solver
 def test_solver_disagreement_shows_a_safe_continuation_ipopt_misses():
     """Seed 0's uniform divergence campaign, eval 97 at 10.2 s, agent 5 (a vehicle): every start of IPOPT's
     continuation after DMPS's action ends in local infeasibility, while Fatrop's brake-after start returns a
