@@ -22,11 +22,10 @@ and then with FCL on exact boxes, is the MPC-optimal safe action. IPOPT is the r
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
@@ -414,6 +413,8 @@ class _Built:
     """One NLP (CasADi SX expressions, IPOPT through ``nlpsol``), built once per class, horizon,
     mode (first action fixed or free), start kind (cold or warm IPOPT options) and obstacle-disc count."""
 
+    status_key = "return_status"  # the solver's stats entry a StartRecord's status is taken from
+
     def __init__(self, is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int):
         self.is_vehicle, self.cfg, self.fixed_first, self.warm = is_vehicle, cfg, fixed_first, warm
         h = cfg.horizon
@@ -519,6 +520,8 @@ class _StagedBuilt:
     optimum unchanged: the state carries the previous input (x_k = (state_k, u_{k-1})), so the smoothness term
     is stage-local; and a step's midpoint rows take the next state as the model's step from this stage rather
     than the next stage's variables. The initial state (and, with ``fixed_first``, u_0) are fixed by bounds."""
+
+    status_key = "unified_return_status"  # Fatrop's own return status is a bare integer
 
     def __init__(self, is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int):
         self.is_vehicle, self.cfg, self.fixed_first, self.warm = is_vehicle, cfg, fixed_first, warm
@@ -640,7 +643,7 @@ def _solve(built, p: MPCProblem, guess_u: np.ndarray, guess_x: np.ndarray, u0, l
     controls = np.zeros((built.cfg.horizon, 2))
     controls[:, : built.nu] = u
     return {
-        "status": str(stats.get("unified_return_status") if built.cfg.solver == "fatrop" else stats["return_status"]),
+        "status": str(stats[built.status_key]),
         "success": bool(stats["success"]),
         "objective": float(sol["f"]),
         "controls": controls,
@@ -758,7 +761,7 @@ def solve_multistart(
     recs, outs = [], []
     for name, guess in starts.items():
         for solver in solvers:
-            one = cfg if len(solvers) == 1 else dataclasses.replace(cfg, solver=solver)
+            one = cfg if len(solvers) == 1 else replace(cfg, solver=solver)
             label = name if len(solvers) == 1 else f"{name}:{solver}"
             rec, out = solve_start(p, np.clip(np.asarray(guess, float), -1, 1), one, label, u0=u0)
             recs.append(rec)

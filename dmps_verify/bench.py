@@ -363,20 +363,24 @@ def bench_safety(
     by_class: dict[str, tuple[list[float], list[bool]]] = {}  # NMPC key -> (times, is vehicle)
     first_actions: dict[str, list] = {}  # solver -> each cold H = 10 solve's (feasible, first action)
 
+    def timed(key: str, seconds: float, is_vehicle: bool) -> None:
+        times, classes = by_class.setdefault(key, ([], []))
+        times.append(seconds)
+        classes.append(is_vehicle)
+
+    def suffix(solver: str) -> str:  # IPOPT's keys keep their names; another solver's end in its own
+        return "" if solver == "ipopt" else f"_{solver}"
+
     # h10_no_swept_bound: the same solves with the sample distances of radii plus margin only (no
     # ``NMPCConfig.swept_bound``), so that the run itself gives the cost of that bound as a ratio.
     # Each further solver's keys end in its name; an agent's steps are solved by each solver in turn.
     for key, horizon, bound in (("h10", 10, True), ("h10_no_swept_bound", 10, False), ("h30", 30, True)):
-        for solver in nmpc_solvers:
-            sfx = "" if solver == "ipopt" else f"_{solver}"
-            by_class.setdefault(f"nmpc_{key}_cold{sfx}", ([], []))
-            by_class.setdefault(f"nmpc_{key}_warm{sfx}", ([], []))
         iters: dict[str, list[int]] = {}
         feas: dict[str, list[bool]] = {}
         for _, b, i, veh in chosen:
             for solver in nmpc_solvers:
                 cfg = NMPCConfig(horizon=horizon, swept_bound=bound, solver=solver)
-                sfx = "" if solver == "ipopt" else f"_{solver}"
+                sfx = suffix(solver)
                 say(f"nmpc H={horizon} {solver} agent {b}/{i}")
                 prev = None
                 for k in range(len(states)):
@@ -386,14 +390,12 @@ def bench_safety(
                     p = problem_for(scene, i, nom[i], cfg)
                     if key == "h10":
                         rec, out = solve_start(p, p.nominal, cfg, "nominal")
-                        by_class[f"nmpc_{key}_cold{sfx}"][0].append(rec.solve_ms * 1e-3)
-                        by_class[f"nmpc_{key}_cold{sfx}"][1].append(veh)
+                        timed(f"nmpc_{key}_cold{sfx}", rec.solve_ms * 1e-3, veh)
                         iters.setdefault(f"{key}_cold{sfx}", []).append(rec.iterations)
                         first_actions.setdefault(solver, []).append((rec.feasible, out["controls"][0]))
                     if prev is not None and prev[0].feasible:
                         rec, out = solve_start(p, p.nominal, cfg, "warm", warm_from=prev[1])
-                        by_class[f"nmpc_{key}_warm{sfx}"][0].append(rec.solve_ms * 1e-3)
-                        by_class[f"nmpc_{key}_warm{sfx}"][1].append(veh)
+                        timed(f"nmpc_{key}_warm{sfx}", rec.solve_ms * 1e-3, veh)
                         iters.setdefault(f"{key}_warm{sfx}", []).append(rec.iterations)
                     else:
                         rec, out = solve_start(p, p.nominal, cfg, "nominal")
@@ -405,8 +407,6 @@ def bench_safety(
             extra["nmpc_feasible_share"][name] = float(np.mean(fs))
     say("nmpc multi-start")
     cbf_start = CBFFilter()  # the CBF action as a start (not timed): one OSQP set-up for all
-    for solver in nmpc_solvers:
-        by_class.setdefault("nmpc_multistart" if solver == "ipopt" else f"nmpc_multistart_{solver}", ([], []))
     for _, b, i, veh in chosen:
         for k in range(0, len(states), 3):
             scene, nom = scenes[k * n_scenes + b]
@@ -419,11 +419,9 @@ def bench_safety(
             d_a = correct(model, obs_k[b : b + 1, i : i + 1], nom_k[b : b + 1, i : i + 1], mask[i : i + 1])
             starts = default_starts(p, cfg, {"dmps": d_a.corrected[0, 0].double().numpy(), "cbf": cbf_a})
             for solver in nmpc_solvers:
-                key = "nmpc_multistart" if solver == "ipopt" else f"nmpc_multistart_{solver}"
                 t0 = time.perf_counter()
                 solve_multistart(p, dataclasses.replace(cfg, solver=solver), starts)
-                by_class[key][0].append(time.perf_counter() - t0)
-                by_class[key][1].append(veh)
+                timed(f"nmpc_multistart{suffix(solver)}", time.perf_counter() - t0, veh)
     for key, (times, _) in by_class.items():
         lat[key] = times
     if len(nmpc_solvers) > 1:

@@ -759,10 +759,8 @@ def _falsify(args, config, base, choice, out: Path, backend) -> int:
         f"wrote {out / 'summary.json'}, {out / 'evals.json'}, {out / 'campaign.png'}, {out / 'campaign.sqlite'}"
     )
     if args.divergence_episodes:
-        from controllers.nmpc import NMPCConfig
         from dmps_verify.falsify import divergence_stage
 
-        div_nmpc = NMPCConfig(solver=args.nmpc_solver)
         with _progress_bar() as bar:
             task = bar.add_task("divergence: critical states", total=args.divergence_states)
             div = divergence_stage(
@@ -773,7 +771,7 @@ def _falsify(args, config, base, choice, out: Path, backend) -> int:
                 args.divergence_states,
                 out / "divergence",
                 lambda n: bar.update(task, completed=n),
-                div_nmpc,
+                args.nmpc_solver,
             )
         console.print(
             f"divergence over {div['mpc_feasible']} MPC-feasible states of {len(div['episodes'])} episodes: "

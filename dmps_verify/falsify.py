@@ -170,12 +170,19 @@ def replay(path: str | Path, choice: ControllerChoice) -> dict:
 
 
 def divergence_stage(
-    rows: list[EvalRow], space, policy, episodes: int, max_states: int, out: str | Path, progress=None, nmpc=None
+    rows: list[EvalRow],
+    space,
+    policy,
+    episodes: int,
+    max_states: int,
+    out: str | Path,
+    progress=None,
+    nmpc_solver: str = "ipopt",
 ) -> dict:
     """The second stage of the divergence search (DESIGN.md section 9): the campaign's cheap rollouts
     ranked the episodes by weighted robustness; over the ``episodes`` most critical of them, the
     critical and pre-collision states (``dmps_verify.compare``) are compared with the MPC-optimal
-    safe action (multi-start NMPC), ``max_states`` states in all.
+    safe action (multi-start NMPC through ``nmpc_solver``, ``NMPCConfig.solver``), ``max_states`` states in all.
 
     Writes ``sweep.csv``, ``sweep_summary.png`` and ``sweep_summary.json`` to ``out``; the summary
     adds the campaign rows the episodes came from and the states where DMPS lies farthest from the MPC.
@@ -185,7 +192,8 @@ def divergence_stage(
     ranked = sorted((r for r in rows if r.valid), key=lambda r: (r.weighted, r.idx))[:episodes]
     scenarios = [space.scenario(np.asarray(r.point)) for r in ranked]
     labels = [r.idx for r in ranked]
-    states, found = cmp.sweep(scenarios, labels, policy, max_states, progress, nmpc=nmpc or cmp.NMPCConfig())
+    nmpc = cmp.NMPCConfig(solver=nmpc_solver)
+    states, found = cmp.sweep(scenarios, labels, policy, max_states, progress, nmpc=nmpc)
     out = Path(out)
     summary = cmp.write_sweep(states, out)
     feasible = [s for s in states if s["safe_mpc"]]

@@ -367,9 +367,7 @@ def test_divergence_stage_compares_the_least_robust_episodes(tmp_path):
     assert all(f["dmps_to_mpc"] >= 0.0 for f in s["farthest"])
     assert json.loads((tmp_path / "div" / "sweep_summary.json").read_text())["episodes"][0]["eval_idx"] == least.idx
     # The same states through Fatrop: the same verdicts, the MPC's action to the solvers' tolerance
-    from controllers.nmpc import NMPCConfig
-
-    f = divergence_stage(rows, space, policy, 1, 2, tmp_path / "div_fatrop", nmpc=NMPCConfig(solver="fatrop"))
+    f = divergence_stage(rows, space, policy, 1, 2, tmp_path / "div_fatrop", nmpc_solver="fatrop")
     assert f["classification"] == s["classification"] and f["mpc_feasible"] == s["mpc_feasible"]
     for a, b in zip(f["farthest"], s["farthest"], strict=True):
         assert (a["t_s"], a["agent"]) == (b["t_s"], b["agent"])
