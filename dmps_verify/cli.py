@@ -473,10 +473,12 @@ def _load_compare_policy(checkpoint_dir: str | None):
 def cmd_compare(args) -> int:
     from rich.progress import Progress
 
+    from controllers.nmpc import NMPCConfig
     from controllers.variants import variant_spec
     from dmps_verify import compare as cmp
     from sim.scenario import DENSITIES, Scenario, generate
 
+    nmpc = NMPCConfig(solver=args.nmpc_solver)
     policy = _load_compare_policy(args.checkpoint)
     if not variant_spec(policy.variant).uses_dmps_model:
         raise UsageError(f"compare needs a DMPS policy; {args.checkpoint or 'the default'} is {policy.variant!r}")
@@ -493,10 +495,16 @@ def cmd_compare(args) -> int:
                 policy,
                 args.max_states,
                 lambda n: bar.update(task, completed=n),
+                nmpc=nmpc,
             )
         summary = cmp.write_sweep(rows, out)
         summary.update(
-            {"episodes": args.episodes, "critical_states_found": summaries, "checkpoint": str(args.checkpoint or "")}
+            {
+                "episodes": args.episodes,
+                "critical_states_found": summaries,
+                "checkpoint": str(args.checkpoint or ""),
+                "nmpc_solver": nmpc.solver,
+            }
         )
         (out / "sweep_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
         console.print_json(json.dumps(summary))
@@ -516,10 +524,10 @@ def cmd_compare(args) -> int:
     if not 0 <= step < len(rec.scenes):
         raise UsageError(f"--t {args.t} is outside the episode (0 to {(len(rec.scenes) - 1) * rec.cfg.dt_s:.1f} s)")
     try:
-        res = cmp.compare_state(rec, policy, step, args.agent)
+        res = cmp.compare_state(rec, policy, step, args.agent, nmpc)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    grid = cmp.safe_set_map(rec, step, args.agent, n=args.grid)
+    grid = cmp.safe_set_map(rec, step, args.agent, nmpc, n=args.grid)
     png = cmp.plot_safe_set(grid, res, out / "safe_set.png")
     res["safe_set"] = {"grid": args.grid, "safe_share": float(grid["safe"].mean()), "png": png.name}
     res["counterexample_trace"] = layout
@@ -865,6 +873,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--grid", type=int, default=21, help="safe-set map cells per axis")
     s.add_argument("--episodes", type=int, help="sweep the critical states of N episodes instead")
     s.add_argument("--max-states", type=int, default=60, help="sweep: states compared in all")
+    s.add_argument(
+        "--nmpc-solver",
+        choices=("ipopt", "fatrop", "ipopt+fatrop"),
+        default="ipopt",
+        help="the NMPC's solver for the MPC-optimal action and every safe-continuation test (ipopt+fatrop: every "
+        "start through both; IPOPT alone can miss safe continuations, docs/RESULTS.md)",
+    )
     s.add_argument("--out", default="runs/compare")
     s.set_defaults(func=cmd_compare)
 

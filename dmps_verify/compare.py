@@ -254,6 +254,7 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
         "dmps": {"cost": float(res.cost[0]), "grad": grad.tolist(), "step_costs": res.step_costs[0].tolist()},
         "mpc": {
             "status": "feasible" if mpc.feasible else "infeasible",
+            "solver": cfg.solver,
             "best_start": mpc.best_start,
             "starts": [
                 {"name": s.name, "status": s.status, "feasible": s.feasible, "objective": s.objective}

@@ -112,3 +112,31 @@ def test_recorded_episodes_have_the_traces_of_the_campaign_rollout_of_the_same_b
         assert len(rec.scenes) == len(rec.obs) == len(rec.nominal) == len(rec.poses) == len(ref.poses)
     alone = rollout([scens[0]], pol, pol.cfg, len(scens[0].vehicles), len(scens[0].robots))[0]
     assert cmp.record_episode(scens[0], pol).trace_sha256() == alone.trace_sha256()
+
+
+def test_both_solvers_find_every_safe_continuation_ipopt_finds_and_record_their_starts(tmp_path):
+    # ipopt+fatrop runs every IPOPT start the reference runs, and Fatrop's besides: nothing safe under IPOPT
+    # alone may turn unsafe, the MPC's optimum may only improve, and each start is recorded under both names.
+    from controllers.nmpc import NMPCConfig
+
+    pol = default_policy()
+    rec = cmp.record_episode(generate("light", 3), pol)
+    t = 40
+    i = int(np.nonzero(rec.scenes[t].active)[0][0])
+    ref = cmp.compare_state(rec, pol, t, i, NMPCConfig(), alpha_grid=4)
+    both = cmp.compare_state(rec, pol, t, i, NMPCConfig(solver="ipopt+fatrop"), alpha_grid=4)
+    assert ref["mpc"]["solver"] == "ipopt" and both["mpc"]["solver"] == "ipopt+fatrop"
+    assert all(both["safe"][k] or not ref["safe"][k] for k in ref["safe"])
+    names = {s["name"] for s in both["mpc"]["starts"]}
+    assert {f"{s['name']}:ipopt" for s in ref["mpc"]["starts"]} <= names
+    assert {f"{s['name']}:fatrop" for s in ref["mpc"]["starts"]} <= names
+    if ref["safe"]["mpc"]:
+        best = {s["name"]: s["objective"] for s in both["mpc"]["starts"] if s["feasible"]}
+        ref_best = min(s["objective"] for s in ref["mpc"]["starts"] if s["feasible"])
+        assert min(best.values()) <= ref_best + 1e-9
+    rc = main(
+        ["compare", "--scenario", "light", "--seed", "3", "--agent", str(i), "--t", "4.0", "--grid", "3"]
+        + ["--nmpc-solver", "ipopt+fatrop", "--out", str(tmp_path)]
+    )
+    assert rc == 0
+    assert json.loads((tmp_path / "compare.json").read_text())["mpc"]["solver"] == "ipopt+fatrop"
