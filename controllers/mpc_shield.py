@@ -11,7 +11,7 @@ and with it its box, stays clear at every step, and between steps too (the sampl
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -34,11 +34,17 @@ class MPCShield:
     """Steps that fell back to full braking."""
 
     def act(self, p: MPCProblem) -> np.ndarray:
-        """The input (2,) to execute now, normalised units."""
-        tries = [dict(warm_from=self.out)] if self.out is not None else []
-        tries += [dict(guess=p.nominal), dict(guess=np.array([-1.0, p.nominal[1] if p.is_vehicle else 0.0]))]
-        for kw in tries:
-            rec, out = solve_start(p, kw.get("guess", p.nominal), self.cfg, warm_from=kw.get("warm_from"))
+        """The input (2,) to execute now, normalised units. Each solver of ``cfg.solver`` in turn (IPOPT first
+        under ``"ipopt+fatrop"``) tries the shifted last solution, then holding the nominal, then braking."""
+        brake = np.array([-1.0, p.nominal[1] if p.is_vehicle else 0.0])
+        solvers = self.cfg.solver.split("+")
+        tries = []
+        for solver in solvers:
+            one = self.cfg if len(solvers) == 1 else replace(self.cfg, solver=solver)
+            tries += [(one, p.nominal, self.out)] if self.out is not None else []
+            tries += [(one, p.nominal, None), (one, brake, None)]
+        for cfg, guess, warm in tries:
+            rec, out = solve_start(p, guess, cfg, warm_from=warm)
             if rec.feasible:
                 self.plan, self.used, self.out = out["controls"], 1, out
                 return self.plan[0].copy()

@@ -652,6 +652,7 @@ def _solve(built, p: MPCProblem, guess_u: np.ndarray, guess_x: np.ndarray, u0, l
         "solve_ms": ms,
         "iterations": int(stats["iter_count"]),
         "m": built.m,
+        "solver": built.cfg.solver,
     }
 
 
@@ -705,14 +706,17 @@ def solve_start(
     u0=None,
     warm_from: dict | None = None,
 ) -> tuple[StartRecord, dict]:
-    """One IPOPT run from holding ``guess`` (2,) over the horizon (or from ``warm_from``'s solution)."""
+    """One run of the NMPC's solver (IPOPT under ``"ipopt+fatrop"``) from holding ``guess`` (2,) over the
+    horizon, or from ``warm_from``'s solution shifted by a step (its multipliers too where it came from the same
+    NLP)."""
     h = cfg.horizon
     m = disc_count(p.obstacles_r.size, cfg)
     built = _built(p.is_vehicle, cfg, p.sim_cfg, u0 is not None, warm_from is not None, m)
     if warm_from is not None:
         gu = np.vstack((warm_from["controls"][1:], warm_from["controls"][-1:]))
-        # Multipliers carry over only between NLPs of the same shape.
-        lam = warm_from["lam"] if warm_from.get("m") == m else None
+        # Multipliers carry over only between NLPs of the same shape and layout (one solver's).
+        same_nlp = warm_from.get("m") == m and warm_from.get("solver", "ipopt") == built.cfg.solver
+        lam = warm_from["lam"] if same_nlp else None
     else:
         gu = np.repeat(np.asarray(guess, float)[None], h, 0)
         if u0 is not None:

@@ -28,6 +28,7 @@ class UsageError(Exception):
 
 err_console = Console(stderr=True)
 PROGRESS_LINE_S = 60.0
+NMPC_SOLVERS = ("ipopt", "fatrop", "ipopt+fatrop")  # controllers.nmpc.SOLVERS, without importing CasADi
 """``dmps-verify train`` without a terminal: seconds of training between two plain progress lines."""
 
 
@@ -439,6 +440,7 @@ def cmd_shield_check(args) -> int:
             args.seed,
             progress=lambda n: bar.update(task, completed=n),
             swept_bound=not args.no_swept_bound,
+            nmpc_solver=args.nmpc_solver,
         )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -875,7 +877,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-states", type=int, default=60, help="sweep: states compared in all")
     s.add_argument(
         "--nmpc-solver",
-        choices=("ipopt", "fatrop", "ipopt+fatrop"),
+        choices=NMPC_SOLVERS,
         default="ipopt",
         help="the NMPC's solver for the MPC-optimal action and every safe-continuation test (ipopt+fatrop: every "
         "start through both; IPOPT alone can miss safe continuations, docs/RESULTS.md)",
@@ -891,6 +893,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-swept-bound",
         action="store_true",
         help="the NMPC keeps only radii plus margin at its sampled instants (NMPCConfig.swept_bound off)",
+    )
+    s.add_argument(
+        "--nmpc-solver",
+        choices=NMPC_SOLVERS,
+        default="ipopt",
+        help="the NMPC's solver for the feasible start and the shield (ipopt+fatrop: Fatrop where IPOPT fails)",
     )
     s.add_argument("--out", default="docs/results")
     s.set_defaults(func=cmd_shield_check)
@@ -925,7 +933,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--nmpc-solver",
-        choices=("ipopt", "fatrop", "ipopt+fatrop"),
+        choices=NMPC_SOLVERS,
         default="ipopt",
         help="the NMPC's solver for the divergence objective and stage (IPOPT is the reference; Fatrop solves the "
         "same NLP, docs/BENCHMARKS.md; ipopt+fatrop runs every start through both)",

@@ -111,15 +111,21 @@ def _scene(case: ClosedLoopCase, ego: dict, k: int, cfg: SimConfig):
     return scene_from_agents(agents, cfg)
 
 
-def run_case(case: ClosedLoopCase, shield: str, cfg: SimConfig = SimConfig(), swept_bound: bool = True) -> dict:
+def run_case(
+    case: ClosedLoopCase,
+    shield: str,
+    cfg: SimConfig = SimConfig(),
+    swept_bound: bool = True,
+    nmpc_solver: str = "ipopt",
+) -> dict:
     """Runs one shield ("mpc" or "cbf") on the case; returns the FCL verdict and counters.
 
     ``feasible_start`` is False (and nothing else is run) when the MPC finds no solution from the
-    first state; the case then does not count for either shield. ``swept_bound`` is the NMPC's
-    (``NMPCConfig.swept_bound``).
+    first state; the case then does not count for either shield. ``swept_bound`` and ``nmpc_solver`` are the
+    NMPC's (``NMPCConfig.swept_bound``, ``NMPCConfig.solver``; ``MPCShield.act`` tries each solver in turn).
     """
     dt = cfg.dt_s
-    n_cfg = NMPCConfig(horizon=case.steps, swept_bound=swept_bound)
+    n_cfg = NMPCConfig(horizon=case.steps, swept_bound=swept_bound, solver=nmpc_solver)
     mpc = MPCShield(n_cfg)
     cbf = CBFFilter()
     e = case.ego
@@ -172,16 +178,22 @@ def run_case(case: ClosedLoopCase, shield: str, cfg: SimConfig = SimConfig(), sw
 
 
 def shield_report(
-    n_cases: int = 200, steps: int = 15, first_seed: int = 0, progress=None, swept_bound: bool = True
+    n_cases: int = 200,
+    steps: int = 15,
+    first_seed: int = 0,
+    progress=None,
+    swept_bound: bool = True,
+    nmpc_solver: str = "ipopt",
 ) -> dict:
     """Both shields on the first ``n_cases`` cases with a feasible start (seeds from ``first_seed``); the
-    start's feasibility and the MPC shield use the NMPC with or without ``swept_bound``."""
+    start's feasibility and the MPC shield use the NMPC with or without ``swept_bound``, through
+    ``nmpc_solver``."""
     from sim.metrics import wilson_interval
 
     rows, seed, skipped = [], first_seed, 0
     while len(rows) < n_cases:
         case = make_case(seed, steps)
-        m = run_case(case, "mpc", swept_bound=swept_bound)
+        m = run_case(case, "mpc", swept_bound=swept_bound, nmpc_solver=nmpc_solver)
         if m["feasible_start"]:
             c = run_case(case, "cbf")
             rows.append({"seed": seed, "ego": case.ego["kind"], "mpc": m, "cbf": c})
@@ -201,6 +213,7 @@ def shield_report(
         "infeasible_starts_skipped": skipped,
         "steps": steps,
         "swept_bound": swept_bound,
+        "nmpc_solver": nmpc_solver,
         "seeds": [first_seed, seed - 1],
         "mpc_overlap": rate("mpc", "overlap"),
         "cbf_overlap": rate("cbf", "overlap"),

@@ -58,3 +58,22 @@ def test_shield_check_cli_reports_both_shields_with_and_without_the_swept_bound(
         assert res["cases"] == len(res["rows"]) == 2 and res["swept_bound"] is bound
         for key in ("mpc_overlap", "cbf_overlap", "mpc_swept_sampled_cases"):
             assert res[key]["of"] == 2
+
+
+def test_shield_with_both_solvers_keeps_every_ipopt_feasible_start_and_never_overlaps(tmp_path):
+    # Under ipopt+fatrop the shield tries IPOPT's starts first and Fatrop's after, so each case IPOPT could
+    # start stays a case, and a case IPOPT could not start may join.
+    import json
+
+    from controllers.nmpc import SOLVERS
+    from dmps_verify.cli import NMPC_SOLVERS, main
+
+    assert NMPC_SOLVERS == SOLVERS
+    for seed in range(12):
+        case = make_case(seed)
+        ref, both = run_case(case, "mpc"), run_case(case, "mpc", nmpc_solver="ipopt+fatrop")
+        assert both["feasible_start"] or not ref["feasible_start"], seed
+        if both["feasible_start"]:
+            assert not both["overlap"] and both["swept_contacts_sampled"] == 0, (seed, both)
+    assert main(["shield-check", "--cases", "2", "--nmpc-solver", "fatrop", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "shield_check.json").read_text())["nmpc_solver"] == "fatrop"

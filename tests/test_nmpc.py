@@ -162,6 +162,32 @@ def test_fatrop_solves_the_same_nlp_as_ipopt():
     assert min(compared.values()) >= 2, compared
 
 
+def test_a_warm_start_from_the_other_solver_keeps_the_solution_and_drops_the_multipliers():
+    """The two layouts order their rows differently, so multipliers from one solver's NLP mean nothing in the
+    other's; a warm start across solvers shifts the solution and starts the multipliers afresh, which solves the
+    problem as a cold start from that guess does."""
+    scene0, nominal0 = dense_state(3, 59)
+    scene, nominal = dense_state(3, 60)
+    done = 0
+    for i in np.nonzero(scene.active & scene0.active)[0][:4]:
+        i = int(i)
+        for first, second in (("fatrop", "ipopt"), ("ipopt", "fatrop")):
+            a, b = NMPCConfig(horizon=10, solver=first), NMPCConfig(horizon=10, solver=second)
+            p0 = problem_from_scene(scene0, i, nominal0[i], cv_prediction(scene0, scene0.neighbours(i, 25.0, 4), 10))
+            p = problem_from_scene(scene, i, nominal[i], cv_prediction(scene, scene.neighbours(i, 25.0, 4), 10))
+            r0, before = solve_start(p0, p0.nominal, a, "nominal")
+            if not r0.feasible:
+                continue
+            assert before["solver"] == first
+            rec, out = solve_start(p, p.nominal, b, "warm", warm_from=before)
+            done += 1
+            assert out["solver"] == second
+            same = solve_start(p, p.nominal, b, "warm", warm_from={**before, "lam": None, "m": -1})
+            assert rec.feasible == same[0].feasible and rec.iterations == same[0].iterations
+            np.testing.assert_array_equal(out["controls"], same[1]["controls"])
+    assert done >= 4
+
+
 @pytest.mark.parametrize("fixed_first", [False, True])
 def test_the_staged_nlp_has_the_same_rows_as_ipopts(fixed_first):
     """At any point on the model's trajectories the two NLP layouts give the same objective and the same
