@@ -165,6 +165,34 @@ def _mpc_problem(rec: Recording, t: int, i: int, nominal: np.ndarray, cfg: NMPCC
     return problem_for(scene, i, nominal, cfg, pred)
 
 
+def oracle_alpha(safe_at, grad: np.ndarray, used_alpha: float, nominal_safe: bool, grid: int = 24) -> float | None:
+    """The oracle step along DMPS's own direction (DESIGN.md section 8): the smallest alpha whose action
+    ``safe_at(alpha)`` holds, 0 where the nominal is safe, None where no alpha up to a normalised move of 4 is.
+
+    The scan takes ``grid`` alphas up to that move and six up to ``used_alpha``, so the alpha DMPS used is among
+    them and a safe corrected action bounds the oracle by the alpha that made it. Between the last unsafe and the
+    first safe alpha it bisects 8 times. The verdicts along the ray need not form an interval (the multi-start
+    NMPC can miss a continuation; safe sets are not convex), so this is the first safe alpha the scan meets."""
+    if nominal_safe:
+        return 0.0
+    g_norm = float(np.linalg.norm(grad))
+    if g_norm <= 1e-9:
+        return None
+    scan = np.linspace(0.0, 4.0 / g_norm, grid + 1)[1:]
+    if used_alpha > 0:
+        scan = np.union1d(scan, np.linspace(0.0, used_alpha, 7)[1:])
+    prev = 0.0
+    for al in scan:
+        if safe_at(float(al)):
+            lo, hi = prev, float(al)
+            for _ in range(8):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (lo, mid) if safe_at(mid) else (mid, hi)
+            return hi
+        prev = float(al)
+    return None
+
+
 def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPCConfig(), alpha_grid: int = 24) -> dict:
     """Every action and divergence measure of DESIGN.md section 8 for agent i at step t."""
     scene = rec.scenes[t]
@@ -193,23 +221,9 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
         return bool(safe_continuation(p, np.clip(u, -1, 1), cfg).feasible)
 
     safe_flags = {"nominal": safe(a_n), "dmps": safe(a_d), "cbf": safe(a_c), "mpc": bool(mpc.feasible)}
-    # Oracle step along DMPS's own direction: the smallest alpha whose action is safe.
-    oracle = None
-    g_norm = float(np.linalg.norm(grad))
-    if safe_flags["nominal"]:
-        oracle = 0.0
-    elif g_norm > 1e-9:
-        alphas = np.linspace(0.0, 4.0 / g_norm, alpha_grid + 1)[1:]  # up to a normalised move of 4
-        prev = 0.0
-        for al in alphas:
-            if safe(np.clip(a_n - al * grad, -1, 1)):
-                lo, hi = prev, al
-                for _ in range(8):  # bisection between the last unsafe and the first safe alpha
-                    mid = 0.5 * (lo + hi)
-                    lo, hi = (lo, mid) if safe(np.clip(a_n - mid * grad, -1, 1)) else (mid, hi)
-                oracle = hi
-                break
-            prev = al
+    oracle = oracle_alpha(
+        lambda al: safe(np.clip(a_n - al * grad, -1, 1)), grad, used_alpha, safe_flags["nominal"], alpha_grid
+    )
     d_move, s_move = a_d - a_n, a_star - a_n
     dn, sn = float(np.linalg.norm(d_move)), float(np.linalg.norm(s_move))
     ratio = dn / sn if sn > 1e-6 else (0.0 if dn <= 1e-6 else None)  # None: a* = a_n, DMPS moved

@@ -6,6 +6,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from controllers.dmps import correct
@@ -140,3 +141,26 @@ def test_both_solvers_find_every_safe_continuation_ipopt_finds_and_record_their_
     )
     assert rc == 0
     assert json.loads((tmp_path / "compare.json").read_text())["mpc"]["solver"] == "ipopt+fatrop"
+
+
+def test_the_oracle_alpha_is_the_first_safe_alpha_on_a_scan_that_holds_dmps_own():
+    grad = np.array([0.06, 0.04])  # a move of 4 is alpha 55; the coarse scan's first alpha is 2.3
+    calls = []
+
+    def safe_between(*spans):
+        def at(al):
+            calls.append(al)
+            return any(lo <= al <= hi for lo, hi in spans)
+
+        return at
+
+    # Safe just below DMPS's alpha of 0.3, unsafe after, safe again far out: the oracle lies at or below 0.3.
+    al = cmp.oracle_alpha(safe_between((0.22, 0.35), (20.0, 99.0)), grad, 0.3, False)
+    assert 0.22 <= al <= 0.25 + 1e-12 and al <= 0.3
+    assert cmp.oracle_alpha(safe_between((3.0, 99.0)), grad, 0.3, False) == pytest.approx(3.0, abs=55 / 24 / 2**8)
+    assert cmp.oracle_alpha(safe_between(), grad, 0.3, False) is None
+    assert cmp.oracle_alpha(safe_between(), grad, 0.3, True) == 0.0
+    assert cmp.oracle_alpha(safe_between((0.0, 1.0)), np.zeros(2), 0.3, False) is None
+    calls.clear()
+    cmp.oracle_alpha(safe_between(), grad, 0.3, False)
+    assert 0.3 in calls and len(calls) == 24 + 6
