@@ -28,8 +28,9 @@ class UsageError(Exception):
 
 err_console = Console(stderr=True)
 PROGRESS_LINE_S = 60.0
-NMPC_SOLVERS = ("ipopt", "fatrop", "ipopt+fatrop")  # controllers.nmpc.SOLVERS, without importing CasADi
 """``dmps-verify train`` without a terminal: seconds of training between two plain progress lines."""
+NMPC_SOLVERS = ("ipopt", "fatrop", "ipopt+fatrop")
+"""``controllers.nmpc.SOLVERS``, named here so that building the parser does not import CasADi."""
 
 
 def _rate_cell(m: dict) -> str:
