@@ -11,11 +11,11 @@ and with it its box, stays clear at every step, and between steps too (the sampl
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.nmpc import MPCProblem, NMPCConfig, _rollout, solve_start
+from controllers.nmpc import MPCProblem, NMPCConfig, _rollout, solve_start, solver_configs
 
 
 @dataclass
@@ -37,10 +37,8 @@ class MPCShield:
         """The input (2,) to execute now, normalised units. Each solver of ``cfg.solver`` in turn (IPOPT first
         under ``"ipopt+fatrop"``) tries the shifted last solution, then holding the nominal, then braking."""
         brake = np.array([-1.0, p.nominal[1] if p.is_vehicle else 0.0])
-        solvers = self.cfg.solver.split("+")
         tries = []
-        for solver in solvers:
-            one = self.cfg if len(solvers) == 1 else replace(self.cfg, solver=solver)
+        for one in solver_configs(self.cfg):
             tries += [(one, p.nominal, self.out)] if self.out is not None else []
             tries += [(one, p.nominal, None), (one, brake, None)]
         for cfg, guess, warm in tries:

@@ -673,8 +673,14 @@ def _obstacle_parameters(p: MPCProblem, cfg: NMPCConfig, m: int) -> tuple[np.nda
 def _built(
     is_vehicle: bool, cfg: NMPCConfig, sim_cfg: SimConfig, fixed_first: bool, warm: bool, m: int
 ) -> _Built | _StagedBuilt:
-    kind = _StagedBuilt if cfg.solver == "fatrop" else _Built  # "ipopt+fatrop": IPOPT for one start
+    kind = _StagedBuilt if cfg.solver == "fatrop" else _Built
     return kind(is_vehicle, cfg, sim_cfg, fixed_first, warm, m)
+
+
+def solver_configs(cfg: NMPCConfig) -> list[NMPCConfig]:
+    """One config per solver of ``cfg.solver``, in order (IPOPT first under ``"ipopt+fatrop"``); ``[cfg]`` for one."""
+    solvers = cfg.solver.split("+")
+    return [cfg] if len(solvers) == 1 else [replace(cfg, solver=solver) for solver in solvers]
 
 
 def disc_count(n_discs: int, cfg: NMPCConfig) -> int:
@@ -709,6 +715,7 @@ def solve_start(
     """One run of the NMPC's solver (IPOPT under ``"ipopt+fatrop"``) from holding ``guess`` (2,) over the
     horizon, or from ``warm_from``'s solution shifted by a step (its multipliers too where it came from the same
     NLP)."""
+    cfg = solver_configs(cfg)[0]
     h = cfg.horizon
     m = disc_count(p.obstacles_r.size, cfg)
     built = _built(p.is_vehicle, cfg, p.sim_cfg, u0 is not None, warm_from is not None, m)
@@ -760,13 +767,12 @@ def solve_multistart(
     """Every start (through each solver of ``cfg.solver``), then the best feasible one, re-checked with FCL
     (module doc). With two solvers a start's records are named ``start:solver``."""
     starts = starts if starts is not None else default_starts(p, cfg)
-    solvers = cfg.solver.split("+")
+    configs = solver_configs(cfg)
     t0 = time.perf_counter()
     recs, outs = [], []
     for name, guess in starts.items():
-        for solver in solvers:
-            one = cfg if len(solvers) == 1 else replace(cfg, solver=solver)
-            label = name if len(solvers) == 1 else f"{name}:{solver}"
+        for one in configs:
+            label = name if len(configs) == 1 else f"{name}:{one.solver}"
             rec, out = solve_start(p, np.clip(np.asarray(guess, float), -1, 1), one, label, u0=u0)
             recs.append(rec)
             outs.append(out)

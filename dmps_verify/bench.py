@@ -407,12 +407,12 @@ def bench_safety(
             extra["nmpc_feasible_share"][name] = float(np.mean(fs))
     say("nmpc multi-start")
     cbf_start = CBFFilter()  # the CBF action as a start (not timed): one OSQP set-up for all
+    cfg = NMPCConfig(horizon=10)
     for _, b, i, veh in chosen:
         for k in range(0, len(states), 3):
             scene, nom = scenes[k * n_scenes + b]
             if not scene.active[i]:
                 break
-            cfg = NMPCConfig(horizon=10)
             p = problem_for(scene, i, nom[i], cfg)
             cbf_a = cbf_start.filter(scene, i, nom[i]).action
             obs_k, nom_k = states[k][1], states[k][2]

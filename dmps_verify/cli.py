@@ -804,6 +804,10 @@ def cmd_replay(args) -> int:
     return 0 if result["identical"] else 1
 
 
+def _nmpc_solver_argument(s: argparse.ArgumentParser, help_text: str) -> None:
+    s.add_argument("--nmpc-solver", choices=NMPC_SOLVERS, default="ipopt", help=help_text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dmps-verify", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -876,11 +880,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--grid", type=int, default=21, help="safe-set map cells per axis")
     s.add_argument("--episodes", type=int, help="sweep the critical states of N episodes instead")
     s.add_argument("--max-states", type=int, default=60, help="sweep: states compared in all")
-    s.add_argument(
-        "--nmpc-solver",
-        choices=NMPC_SOLVERS,
-        default="ipopt",
-        help="the NMPC's solver for the MPC-optimal action and every safe-continuation test (ipopt+fatrop: every "
+    _nmpc_solver_argument(
+        s,
+        "the NMPC's solver for the MPC-optimal action and every safe-continuation test (ipopt+fatrop: every "
         "start through both; IPOPT alone can miss safe continuations, docs/RESULTS.md)",
     )
     s.add_argument("--out", default="runs/compare")
@@ -895,11 +897,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the NMPC keeps only radii plus margin at its sampled instants (NMPCConfig.swept_bound off)",
     )
-    s.add_argument(
-        "--nmpc-solver",
-        choices=NMPC_SOLVERS,
-        default="ipopt",
-        help="the NMPC's solver for the feasible start and the shield (ipopt+fatrop: Fatrop where IPOPT fails)",
+    _nmpc_solver_argument(
+        s,
+        "the NMPC's solver for the feasible start and the shield (ipopt+fatrop: Fatrop where IPOPT fails)",
     )
     s.add_argument("--out", default="docs/results")
     s.set_defaults(func=cmd_shield_check)
@@ -932,11 +932,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--states-per-episode", type=int, default=2, help="with --objective divergence: NMPC solves per episode"
     )
-    s.add_argument(
-        "--nmpc-solver",
-        choices=NMPC_SOLVERS,
-        default="ipopt",
-        help="the NMPC's solver for the divergence objective and stage (IPOPT is the reference; Fatrop solves the "
+    _nmpc_solver_argument(
+        s,
+        "the NMPC's solver for the divergence objective and stage (IPOPT is the reference; Fatrop solves the "
         "same NLP, docs/BENCHMARKS.md; ipopt+fatrop runs every start through both)",
     )
     s.add_argument("--workers", type=int, default=2, help="with --backend ray: actors, one chunk of a batch each")
