@@ -72,6 +72,11 @@ class NMPCConfig:
     through both, so that a safe solution either finds counts; a single start (``solve_start``) uses IPOPT.
     Each solver's feasible answers are re-checked by the exact model, but an infeasible one proves nothing,
     and IPOPT and Fatrop miss different ones (docs/RESULTS.md)."""
+    wide_search: bool = False
+    """Where no start of a multi-start (``solve_multistart``, hence ``safe_continuation``) is feasible, try a
+    second pass of ``SECOND_PASS_RANDOM`` random and a sweep of braking starts (``second_pass_starts``), stopping
+    at the first feasible one when the first action is fixed. It makes "no safe action" and "unsafe" verdicts
+    (still upper bounds) costlier to reach, and costs nothing where the first pass succeeds."""
 
     @property
     def instants_per_step(self) -> int:
@@ -761,21 +766,60 @@ def default_starts(p: MPCProblem, cfg: NMPCConfig, extra: dict[str, np.ndarray] 
     return starts
 
 
+SECOND_PASS_RANDOM = 24
+"""Random starts of ``NMPCConfig.wide_search``'s second pass. Of the 13 states where the divergence campaigns
+shipped before it had found DMPS's action unsafe, it found DMPS's action safe at one (docs/RESULTS.md)."""
+
+
+def second_pass_starts(p: MPCProblem, hint, cfg: NMPCConfig) -> dict:
+    """The second pass's initial guesses (``NMPCConfig.wide_search``): full braking at 9 steering angles
+    (robots: one), holding 5 accelerations at ``hint``'s steering, and ``SECOND_PASS_RANDOM`` random actions
+    (seeded apart from ``default_starts``' ones)."""
+    hint = np.asarray(hint, float)
+    steers = np.linspace(-1, 1, 9) if p.is_vehicle else [0.0]
+    starts = {f"brake_steer{d:+.2f}": np.array([-1.0, d]) for d in steers}
+    starts.update(
+        {f"hold_accel{a:+.2f}": np.array([a, hint[1] if p.is_vehicle else 0.0]) for a in np.linspace(-1, 1, 5)}
+    )
+    rng = np.random.default_rng([cfg.seed, 1])
+    for k in range(SECOND_PASS_RANDOM):
+        r = rng.uniform(-1, 1, 2)
+        if not p.is_vehicle:
+            r[1] = 0.0
+        starts[f"wide_random{k}"] = r
+    return starts
+
+
+def _run_starts(p: MPCProblem, cfg: NMPCConfig, starts: dict, u0, prefix: str = "", first_feasible: bool = False):
+    """Records and outputs of every start through each solver of ``cfg.solver`` (until the first feasible one)."""
+    configs = solver_configs(cfg)
+    recs, outs = [], []
+    for name, guess in starts.items():
+        for one in configs:
+            label = prefix + (name if len(configs) == 1 else f"{name}:{one.solver}")
+            rec, out = solve_start(p, np.clip(np.asarray(guess, float), -1, 1), one, label, u0=u0)
+            recs.append(rec)
+            outs.append(out)
+            if first_feasible and rec.feasible:
+                return recs, outs
+    return recs, outs
+
+
 def solve_multistart(
     p: MPCProblem, cfg: NMPCConfig = NMPCConfig(), starts: dict | None = None, u0=None, fcl: bool = True
 ) -> MPCResult:
     """Every start (through each solver of ``cfg.solver``), then the best feasible one, re-checked with FCL
-    (module doc). With two solvers a start's records are named ``start:solver``."""
+    (module doc). With two solvers a start's records are named ``start:solver``. Under ``cfg.wide_search`` a
+    first pass without a feasible start is followed by a second (``second_pass_starts``, records named
+    ``second:...``); ``extra["second_pass"]`` says whether the answer came from it."""
     starts = starts if starts is not None else default_starts(p, cfg)
-    configs = solver_configs(cfg)
     t0 = time.perf_counter()
-    recs, outs = [], []
-    for name, guess in starts.items():
-        for one in configs:
-            label = name if len(configs) == 1 else f"{name}:{one.solver}"
-            rec, out = solve_start(p, np.clip(np.asarray(guess, float), -1, 1), one, label, u0=u0)
-            recs.append(rec)
-            outs.append(out)
+    recs, outs = _run_starts(p, cfg, starts, u0)
+    second = cfg.wide_search and not any(r.feasible for r in recs)
+    if second:
+        hint = u0 if u0 is not None else p.nominal
+        more = _run_starts(p, cfg, second_pass_starts(p, hint, cfg), u0, "second:", first_feasible=u0 is not None)
+        recs, outs = recs + more[0], outs + more[1]
     total_ms = 1e3 * (time.perf_counter() - t0)
     feas = [k for k, r in enumerate(recs) if r.feasible]
     if not feas:
@@ -798,7 +842,7 @@ def solve_multistart(
         poses,
         clean,
         n_contacts,
-        {"best_out": outs[best]},
+        {"best_out": outs[best], "second_pass": second},
     )
 
 

@@ -481,7 +481,7 @@ def cmd_compare(args) -> int:
     from dmps_verify import compare as cmp
     from sim.scenario import DENSITIES, Scenario, generate
 
-    nmpc = NMPCConfig(solver=args.nmpc_solver)
+    nmpc = NMPCConfig(solver=args.nmpc_solver, wide_search=args.nmpc_wide_search)
     policy = _load_compare_policy(args.checkpoint)
     if not variant_spec(policy.variant).uses_dmps_model:
         raise UsageError(f"compare needs a DMPS policy; {args.checkpoint or 'the default'} is {policy.variant!r}")
@@ -507,6 +507,7 @@ def cmd_compare(args) -> int:
                 "critical_states_found": summaries,
                 "checkpoint": str(args.checkpoint or ""),
                 "nmpc_solver": nmpc.solver,
+                "nmpc_wide_search": nmpc.wide_search,
             }
         )
         (out / "sweep_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -667,6 +668,7 @@ def _one_campaign(config, base, choice, out: Path, label: str, backend=None):
                 config.states_per_episode,
                 lambda n: bar.update(nmpc_task, completed=n),
                 config.nmpc_solver,
+                config.nmpc_wide_search,
             )
         try:
             summary = run_campaign(config, base, choice.controller, choice.cfg, out, progress, backend, scorer)
@@ -709,6 +711,7 @@ def cmd_falsify(args) -> int:
             objective=args.objective,
             states_per_episode=args.states_per_episode,
             nmpc_solver=args.nmpc_solver,
+            nmpc_wide_search=args.nmpc_wide_search,
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -783,6 +786,7 @@ def _falsify(args, config, base, choice, out: Path, backend) -> int:
                 out / "divergence",
                 lambda n: bar.update(task, completed=n),
                 args.nmpc_solver,
+                args.nmpc_wide_search,
             )
         console.print(
             f"divergence over {div['mpc_feasible']} MPC-feasible states of {len(div['episodes'])} episodes: "
@@ -804,8 +808,15 @@ def cmd_replay(args) -> int:
     return 0 if result["identical"] else 1
 
 
-def _nmpc_solver_argument(s: argparse.ArgumentParser, help_text: str) -> None:
+def _nmpc_solver_argument(s: argparse.ArgumentParser, help_text: str, wide_search: bool = False) -> None:
     s.add_argument("--nmpc-solver", choices=NMPC_SOLVERS, default="ipopt", help=help_text)
+    if wide_search:
+        s.add_argument(
+            "--nmpc-wide-search",
+            action="store_true",
+            help="where no NMPC start is feasible, a second pass from up to 38 more starts (NMPCConfig.wide_search): "
+            "fewer 'unsafe' and 'no safe action' verdicts that are misses of the local solver",
+        )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -884,6 +895,7 @@ def build_parser() -> argparse.ArgumentParser:
         s,
         "the NMPC's solver for the MPC-optimal action and every safe-continuation test (ipopt+fatrop: every "
         "start through both; IPOPT alone can miss safe continuations, docs/RESULTS.md)",
+        wide_search=True,
     )
     s.add_argument("--out", default="runs/compare")
     s.set_defaults(func=cmd_compare)
@@ -936,6 +948,7 @@ def build_parser() -> argparse.ArgumentParser:
         s,
         "the NMPC's solver for the divergence objective and stage (IPOPT is the reference; Fatrop solves the "
         "same NLP, docs/BENCHMARKS.md; ipopt+fatrop runs every start through both)",
+        wide_search=True,
     )
     s.add_argument("--workers", type=int, default=2, help="with --backend ray: actors, one chunk of a batch each")
     s.add_argument("--worker-threads", type=int, default=1, help="with --backend ray: torch threads per actor")

@@ -26,7 +26,7 @@ Classification of ``a_d``:
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -165,14 +165,17 @@ def _mpc_problem(rec: Recording, t: int, i: int, nominal: np.ndarray, cfg: NMPCC
     return problem_for(scene, i, nominal, cfg, pred)
 
 
-def oracle_alpha(safe_at, grad: np.ndarray, used_alpha: float, nominal_safe: bool, grid: int = 24) -> float | None:
+def oracle_alpha(
+    safe_at, grad: np.ndarray, used_alpha: float, nominal_safe: bool, grid: int = 24, used_safe: bool = False
+) -> float | None:
     """The oracle step along DMPS's own direction (DESIGN.md section 8): the smallest alpha whose action
     ``safe_at(alpha)`` holds, 0 where the nominal is safe, None where no alpha up to a normalised move of 4 is.
 
     The scan takes ``grid`` alphas up to that move and six up to ``used_alpha``, so the alpha DMPS used is among
-    them and a safe corrected action bounds the oracle by the alpha that made it. Between the last unsafe and the
-    first safe alpha it bisects 8 times. The verdicts along the ray need not form an interval (the multi-start
-    NMPC can miss a continuation; safe sets are not convex), so this is the first safe alpha the scan meets."""
+    them and a safe corrected action bounds the oracle by the alpha that made it; ``used_safe`` says it is safe
+    without asking ``safe_at`` (a wider test found it so). Between the last unsafe and the first safe alpha it
+    bisects 8 times. The verdicts along the ray need not form an interval (the multi-start NMPC can miss a
+    continuation; safe sets are not convex), so this is the first safe alpha the scan meets."""
     if nominal_safe:
         return 0.0
     g_norm = float(np.linalg.norm(grad))
@@ -183,7 +186,7 @@ def oracle_alpha(safe_at, grad: np.ndarray, used_alpha: float, nominal_safe: boo
         scan = np.union1d(scan, np.linspace(0.0, used_alpha, 7)[1:])
     prev = 0.0
     for al in scan:
-        if safe_at(float(al)):
+        if (used_safe and al == used_alpha) or safe_at(float(al)):
             lo, hi = prev, float(al)
             for _ in range(8):
                 mid = 0.5 * (lo + hi)
@@ -217,12 +220,30 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
     a_n_raw, a_d_raw = a_n, a_d
     a_n, a_d = realisable(p, a_n_raw), realisable(p, a_d_raw)
 
-    def safe(u) -> bool:
-        return bool(safe_continuation(p, np.clip(u, -1, 1), cfg).feasible)
+    second_pass = {"mpc": bool(mpc.extra.get("second_pass", False))}
 
-    safe_flags = {"nominal": safe(a_n), "dmps": safe(a_d), "cbf": safe(a_c), "mpc": bool(mpc.feasible)}
+    def safe(u, name: str | None = None, test: NMPCConfig = cfg) -> bool:
+        res = safe_continuation(p, np.clip(u, -1, 1), test)
+        if name:
+            second_pass[name] = bool(res.extra.get("second_pass", False))
+        return bool(res.feasible)
+
+    safe_flags = {
+        "nominal": safe(a_n, "nominal"),
+        "dmps": safe(a_d, "dmps"),
+        "cbf": safe(a_c, "cbf"),
+        "mpc": bool(mpc.feasible),
+    }
+    # The scan keeps the first pass only (cfg.wide_search would try 76 starts at each unsafe alpha); a DMPS
+    # action that only the second pass found safe still bounds the oracle.
+    first_pass = replace(cfg, wide_search=False)
     oracle = oracle_alpha(
-        lambda al: safe(np.clip(a_n - al * grad, -1, 1)), grad, used_alpha, safe_flags["nominal"], alpha_grid
+        lambda al: safe(np.clip(a_n - al * grad, -1, 1), test=first_pass),
+        grad,
+        used_alpha,
+        safe_flags["nominal"],
+        alpha_grid,
+        used_safe=safe_flags["dmps"],
     )
     d_move, s_move = a_d - a_n, a_star - a_n
     dn, sn = float(np.linalg.norm(d_move)), float(np.linalg.norm(s_move))
@@ -256,6 +277,7 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
             "mpc": a_star.tolist(),
         },
         "safe": safe_flags,
+        "second_pass": {k: v for k, v in second_pass.items() if v},
         "divergence": {
             "dmps_to_mpc": dist_d,
             "cbf_to_mpc": _unit_dist(a_c, a_star),
@@ -269,6 +291,7 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
         "mpc": {
             "status": "feasible" if mpc.feasible else "infeasible",
             "solver": cfg.solver,
+            "wide_search": cfg.wide_search,
             "best_start": mpc.best_start,
             "starts": [
                 {"name": s.name, "status": s.status, "feasible": s.feasible, "objective": s.objective}
@@ -440,9 +463,11 @@ SWEEP_FIELDS = (
     "mpc_spread",
     "mpc_solve_ms",
     "cbf_status",
+    "second_pass",
     "trace_identical",
 )
-"""The sweep table's columns. ``trace_identical`` is filled in a divergence campaign only
+"""The sweep table's columns. ``second_pass``: the verdicts (of nominal, dmps, cbf, mpc, ";"-joined) that only
+``NMPCConfig.wide_search``'s second pass found safe. ``trace_identical`` is filled in a divergence campaign only
 (``dmps_verify.falsify.divergence_scorer``)."""
 
 
@@ -469,6 +494,7 @@ def sweep_row(episode: int, r: dict, source: str = "critical") -> dict:
         "mpc_spread": r["mpc"]["spread"],
         "mpc_solve_ms": r["mpc"]["solve_ms"],
         "cbf_status": r["cbf"]["status"],
+        "second_pass": ";".join(r.get("second_pass", {})),
     }
 
 
@@ -505,6 +531,10 @@ def write_sweep(rows: list[dict], out: Path) -> dict:
         "dmps_safe_share": float(np.mean([r["safe_dmps"] for r in feas])) if feas else None,
         "cbf_safe_share": float(np.mean([r["safe_cbf"] for r in feas])) if feas else None,
         "nominal_safe_share": float(np.mean([r["safe_nominal"] for r in feas])) if feas else None,
+        "second_pass_safe": {
+            k: sum(k in str(r.get("second_pass", "")).split(";") for r in rows)
+            for k in ("nominal", "dmps", "cbf", "mpc")
+        },
     }
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     if len(dd):

@@ -178,11 +178,13 @@ def divergence_stage(
     out: str | Path,
     progress=None,
     nmpc_solver: str = "ipopt",
+    wide_search: bool = False,
 ) -> dict:
     """The second stage of the divergence search (DESIGN.md section 9): the campaign's cheap rollouts
     ranked the episodes by weighted robustness; over the ``episodes`` most critical of them, the
     critical and pre-collision states (``dmps_verify.compare``) are compared with the MPC-optimal
-    safe action (multi-start NMPC through ``nmpc_solver``, ``NMPCConfig.solver``), ``max_states`` states in all.
+    safe action (multi-start NMPC through ``nmpc_solver``, ``NMPCConfig.solver``, with its second pass under
+    ``wide_search``, ``NMPCConfig.wide_search``), ``max_states`` states in all.
 
     Writes ``sweep.csv``, ``sweep_summary.png`` and ``sweep_summary.json`` to ``out``; the summary
     adds the campaign rows the episodes came from and the states where DMPS lies farthest from the MPC.
@@ -192,7 +194,7 @@ def divergence_stage(
     ranked = sorted((r for r in rows if r.valid), key=lambda r: (r.weighted, r.idx))[:episodes]
     scenarios = [space.scenario(np.asarray(r.point)) for r in ranked]
     labels = [r.idx for r in ranked]
-    nmpc = cmp.NMPCConfig(solver=nmpc_solver)
+    nmpc = cmp.NMPCConfig(solver=nmpc_solver, wide_search=wide_search)
     states, found = cmp.sweep(scenarios, labels, policy, max_states, progress, nmpc=nmpc)
     out = Path(out)
     summary = cmp.write_sweep(states, out)
@@ -223,14 +225,18 @@ def _identical(found: dict, campaign_sha256: str | None) -> dict:
 
 
 def divergence_scorer(
-    policy, states_per_episode: int, progress: Callable[[int], None] | None = None, nmpc_solver: str = "ipopt"
+    policy,
+    states_per_episode: int,
+    progress: Callable[[int], None] | None = None,
+    nmpc_solver: str = "ipopt",
+    wide_search: bool = False,
 ):
     """The divergence objective of a campaign (``falsification.campaign.Scorer``), two-stage as DESIGN.md
     section 9 says: each episode is recorded again under ``policy`` (its observations and nominal actions),
     its critical and pre-collision states found (``dmps_verify.compare``), and the NMPC solved at
     ``states_per_episode`` of them only. An episode scores the largest ||a_d - a*|| over its states where the
     MPC finds a safe action, 0 when it has none; ``progress`` gets the states compared so far; ``nmpc_solver``
-    is ``NMPCConfig.solver``.
+    and ``wide_search`` are ``NMPCConfig.solver`` and ``NMPCConfig.wide_search``.
 
     The generation's episodes are recorded as one batch laid out as the local backend's rollout, so that their
     states lie on the very traces FCL confirmed: a batch of one can round the policy's matrix products
@@ -241,7 +247,7 @@ def divergence_scorer(
     from dmps_verify import compare as cmp
 
     done = [0]
-    nmpc = cmp.NMPCConfig(solver=nmpc_solver)
+    nmpc = cmp.NMPCConfig(solver=nmpc_solver, wide_search=wide_search)
 
     def score(scenarios: list[Scenario], records: list) -> list[tuple[float, list[dict]]]:
         out = []

@@ -82,6 +82,8 @@ class CampaignConfig:
     pre-collision states)."""
     nmpc_solver: str = "ipopt"
     """Divergence objective: the NMPC's solver (``controllers.nmpc.NMPCConfig.solver``)."""
+    nmpc_wide_search: bool = False
+    """Divergence objective: the NMPC's second pass where its first finds nothing (``NMPCConfig.wide_search``)."""
 
     def __post_init__(self):
         if self.budget < 1:
@@ -124,6 +126,8 @@ class CampaignConfig:
             d.pop("states_per_episode")
         if self.objective == "robustness" or self.nmpc_solver == "ipopt":  # added later, as search_speeds
             d.pop("nmpc_solver")
+        if self.objective == "robustness" or not self.nmpc_wide_search:
+            d.pop("nmpc_wide_search")
         d["base_scenario"] = base.to_json()
         return d
 

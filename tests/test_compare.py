@@ -164,3 +164,33 @@ def test_the_oracle_alpha_is_the_first_safe_alpha_on_a_scan_that_holds_dmps_own(
     calls.clear()
     cmp.oracle_alpha(safe_between(), grad, 0.3, False)
     assert 0.3 in calls and len(calls) == 24 + 6
+    # DMPS's action found safe by a wider test than safe_at's: the oracle stops at DMPS's alpha at the latest.
+    assert 0.25 <= cmp.oracle_alpha(safe_between(), grad, 0.3, False, used_safe=True) <= 0.3
+    assert cmp.oracle_alpha(safe_between((0.1, 99.0)), grad, 0.3, False, used_safe=True) == pytest.approx(0.1, abs=1e-3)
+
+
+def test_the_second_pass_finds_the_continuation_three_starts_missed_after_dmps_action():
+    """Seed 2's uniform divergence campaign, eval 150, vehicle 7 at 8.3 s: after DMPS's action no start of the first
+    pass (three, through IPOPT and Fatrop) is feasible; the second pass (NMPCConfig.wide_search) finds a
+    continuation that the exact model and FCL both pass (docs/RESULTS.md)."""
+    from pathlib import Path
+
+    from controllers.nmpc import NMPCConfig, safe_continuation
+    from dmps_verify.policies import load_policy
+    from sim.scenario import Scenario
+
+    root = Path(__file__).resolve().parent.parent
+    pol = load_policy(root / "dmps_verify/models/dmps/seed2", "final")
+    scen = Scenario.load(root / "docs/results/falsify/uniform-divergence-seed2/counterexamples/ce_000150.json")
+    rec, layout = cmp.record_counterexample(scen, pol)
+    assert layout["identical"]
+    t, i = 83, 7
+    mask = pol.correction_mask(torch.as_tensor(True), rec.low[i], rec.high[i])
+    a_d = correct(pol.agents.dmps, rec.obs[t][i][None], rec.nominal[t][i][None], mask).corrected[0].double().numpy()
+    wide = NMPCConfig(solver="ipopt+fatrop", wide_search=True)
+    p = cmp._mpc_problem(rec, t, i, rec.nominal[t][i].double().numpy(), wide)
+    res = safe_continuation(p, realisable(p, a_d), wide, fcl=True)
+    assert res.feasible and res.extra["second_pass"] and res.fcl_clean
+    assert res.best_start.startswith("second:")
+    assert not any(s.feasible for s in res.starts if not s.name.startswith("second:"))
+    assert len([s for s in res.starts if not s.name.startswith("second:")]) == 6

@@ -645,11 +645,12 @@ def test_the_divergence_scorer_takes_the_largest_feasible_state(monkeypatch):
     def record_episodes(scens, policy):
         return [f"recording-{s}" for s in scens]
 
-    solvers = []
+    solvers, wides = [], []
 
     def sweep(scens, labels, policy, max_states, progress=None, recordings=None, nmpc=None):
         assert max_states == 3 and recordings == [f"recording-{scens[0]}"]
         solvers.append(nmpc.solver)
+        wides.append(nmpc.wide_search)
         rows = [{"episode": labels[0], **r} for r in canned[scens[0]]]
         return rows, [{"critical": 1, "pre_collision": 0, "trace_sha256": f"sha-{scens[0]}"}]
 
@@ -663,7 +664,9 @@ def test_the_divergence_scorer_takes_the_largest_feasible_state(monkeypatch):
     assert out[1][1] == [{**canned["b"][0], "trace_identical": False}]
     assert solvers == ["ipopt"] * 3
     divergence_scorer(None, 3, nmpc_solver="fatrop")(["a"], [Record("a")])
-    assert solvers[-1] == "fatrop"
+    assert solvers[-1] == "fatrop" and not any(wides)
+    divergence_scorer(None, 3, nmpc_solver="fatrop", wide_search=True)(["a"], [Record("a")])
+    assert wides[-1] is True
 
 
 def test_the_nmpc_solver_is_part_of_a_divergence_campaigns_identity(tmp_path):
@@ -682,6 +685,12 @@ def test_the_nmpc_solver_is_part_of_a_divergence_campaigns_identity(tmp_path):
     assert summary["config"]["nmpc_solver"] == "fatrop"
     with pytest.raises(CampaignError, match="nmpc_solver"):
         run_campaign(_config(budget=8, objective="divergence"), BASE, scripted, CFG, tmp_path, scorer=scorer)
+    assert "nmpc_wide_search" not in _config(objective="divergence").identity(BASE)
+    assert "nmpc_wide_search" not in _config(nmpc_wide_search=True).identity(BASE)
+    wide = _config(budget=4, objective="divergence", nmpc_solver="fatrop", nmpc_wide_search=True)
+    assert wide.identity(BASE)["nmpc_wide_search"] is True
+    with pytest.raises(CampaignError, match="nmpc_wide_search"):
+        run_campaign(wide, BASE, scripted, CFG, tmp_path, scorer=scorer)
 
 
 def test_an_older_campaign_database_gains_the_divergence_columns(tmp_path):

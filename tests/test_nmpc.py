@@ -18,6 +18,7 @@ from controllers.nmpc import (
     disc_count,
     problem_from_scene,
     safe_continuation,
+    second_pass_starts,
     solve_multistart,
     solve_start,
 )
@@ -268,6 +269,37 @@ def test_fixed_first_action_mode():
     assert not safe_continuation(p, np.array([1.0, 0.0]), cfg).feasible  # needs u0 <= 5/12
     ok = safe_continuation(p, np.array([0.3, 0.0]), cfg)
     assert ok.feasible and ok.action[0] == pytest.approx(0.3)
+
+
+def test_the_wide_search_tries_a_second_pass_only_where_the_first_finds_nothing(monkeypatch):
+    """The head-on case's robot after braking (safe): a first pass made to fail is followed by the second, which
+    stops at its first feasible start when u_0 is fixed and runs every start when it is free."""
+    import controllers.nmpc as nmpc
+
+    r = disc_cover((0.35, 0.3)).radius_m
+    cfg = NMPCConfig(horizon=10, rho=0.0, margin_m=0.05, wide_search=True)
+    scene = head_on_case(0.35 + 2 * r + cfg.margin_m + 0.2)
+    p = problem_from_scene(scene, 0, np.array([1.0, 0.0]), cv_prediction(scene, np.array([1]), cfg.horizon))
+    real = nmpc.solve_start
+
+    def first_pass_fails(p_, guess, cfg_, name="guess", u0=None, warm_from=None):
+        rec, out = real(p_, guess, cfg_, name, u0=u0, warm_from=warm_from)
+        return (rec if name.startswith("second:") else nmpc.replace(rec, feasible=False)), out
+
+    monkeypatch.setattr(nmpc, "solve_start", first_pass_fails)
+    second = second_pass_starts(p, np.array([0.3, 0.0]), cfg)
+    assert len(second) == 1 + 5 + nmpc.SECOND_PASS_RANDOM  # a robot brakes straight
+    fixed = safe_continuation(p, np.array([0.3, 0.0]), cfg)
+    assert fixed.feasible and fixed.extra["second_pass"] and fixed.best_start.startswith("second:")
+    assert len(fixed.starts) == 3 + 1  # three first-pass starts, then the second pass's first (braking) start
+    free = solve_multistart(p, cfg, {"nominal": np.array([1.0, 0.0])})
+    assert free.feasible and len(free.starts) == 1 + len(second)
+    assert free.action[0] <= 5 / 12 + 1e-6
+    assert not safe_continuation(p, np.array([0.3, 0.0]), nmpc.replace(cfg, wide_search=False)).feasible
+    assert not safe_continuation(p, np.array([1.0, 0.0]), cfg).feasible  # needs u0 <= 5/12: no pass finds it
+    monkeypatch.setattr(nmpc, "solve_start", real)
+    plain = safe_continuation(p, np.array([0.3, 0.0]), cfg)
+    assert plain.feasible and not plain.extra["second_pass"] and len(plain.starts) == 3
 
 
 def _lerp(p0: np.ndarray, p1: np.ndarray, f: np.ndarray) -> np.ndarray:
