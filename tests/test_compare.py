@@ -181,7 +181,7 @@ def test_the_second_pass_finds_the_continuation_three_starts_missed_after_dmps_a
 
     root = Path(__file__).resolve().parent.parent
     pol = load_policy(root / "dmps_verify/models/dmps/seed2", "final")
-    scen = Scenario.load(root / "docs/results/falsify/uniform-divergence-seed2/counterexamples/ce_000150.json")
+    scen = Scenario.load(root / "docs/results/falsify/solver-disagreement/seed2_ce_000150.json")
     rec, layout = cmp.record_counterexample(scen, pol)
     assert layout["identical"]
     t, i = 83, 7
