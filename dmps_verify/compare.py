@@ -234,7 +234,7 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
         "cbf": safe(a_c, "cbf"),
         "mpc": bool(mpc.feasible),
     }
-    # The scan keeps the first pass only (cfg.wide_search would try 76 starts at each unsafe alpha); a DMPS
+    # The scan keeps the first pass only (the second would try up to 76 more at each unsafe alpha); a DMPS
     # action that only the second pass found safe still bounds the oracle.
     first_pass = replace(cfg, wide_search=False)
     oracle = oracle_alpha(
