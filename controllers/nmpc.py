@@ -757,12 +757,18 @@ def default_starts(p: MPCProblem, cfg: NMPCConfig, extra: dict[str, np.ndarray] 
     if p.is_vehicle:
         starts["brake"][1] = p.nominal[1]
     starts.update(extra or {})
-    rng = np.random.default_rng(cfg.seed)
-    for k in range(cfg.random_starts):
+    starts.update(_random_starts(p, np.random.default_rng(cfg.seed), cfg.random_starts, "random"))
+    return starts
+
+
+def _random_starts(p: MPCProblem, rng: np.random.Generator, n: int, prefix: str) -> dict:
+    """``n`` uniform random actions named ``prefix0``, ``prefix1``, ... (robots: steering 0)."""
+    starts = {}
+    for k in range(n):
         r = rng.uniform(-1, 1, 2)
         if not p.is_vehicle:
             r[1] = 0.0
-        starts[f"random{k}"] = r
+        starts[f"{prefix}{k}"] = r
     return starts
 
 
@@ -781,12 +787,7 @@ def second_pass_starts(p: MPCProblem, hint, cfg: NMPCConfig) -> dict:
     starts.update(
         {f"hold_accel{a:+.2f}": np.array([a, hint[1] if p.is_vehicle else 0.0]) for a in np.linspace(-1, 1, 5)}
     )
-    rng = np.random.default_rng([cfg.seed, 1])
-    for k in range(SECOND_PASS_RANDOM):
-        r = rng.uniform(-1, 1, 2)
-        if not p.is_vehicle:
-            r[1] = 0.0
-        starts[f"wide_random{k}"] = r
+    starts.update(_random_starts(p, np.random.default_rng([cfg.seed, 1]), SECOND_PASS_RANDOM, "wide_random"))
     return starts
 
 

@@ -220,25 +220,17 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
     a_n_raw, a_d_raw = a_n, a_d
     a_n, a_d = realisable(p, a_n_raw), realisable(p, a_d_raw)
 
-    second_pass = {"mpc": bool(mpc.extra.get("second_pass", False))}
-
-    def safe(u, name: str | None = None, test: NMPCConfig = cfg) -> bool:
-        res = safe_continuation(p, np.clip(u, -1, 1), test)
-        if name:
-            second_pass[name] = bool(res.extra.get("second_pass", False))
-        return bool(res.feasible)
-
-    safe_flags = {
-        "nominal": safe(a_n, "nominal"),
-        "dmps": safe(a_d, "dmps"),
-        "cbf": safe(a_c, "cbf"),
-        "mpc": bool(mpc.feasible),
+    after = {
+        k: safe_continuation(p, np.clip(u, -1, 1), cfg) for k, u in (("nominal", a_n), ("dmps", a_d), ("cbf", a_c))
     }
+    after["mpc"] = mpc
+    safe_flags = {k: bool(r.feasible) for k, r in after.items()}
+    second_pass = {k: True for k, r in after.items() if r.extra.get("second_pass", False)}
     # The scan keeps the first pass only (the second would try up to 76 more at each unsafe alpha); a DMPS
     # action that only the second pass found safe still bounds the oracle.
     first_pass = replace(cfg, wide_search=False)
     oracle = oracle_alpha(
-        lambda al: safe(np.clip(a_n - al * grad, -1, 1), test=first_pass),
+        lambda al: bool(safe_continuation(p, np.clip(a_n - al * grad, -1, 1), first_pass).feasible),
         grad,
         used_alpha,
         safe_flags["nominal"],
@@ -277,7 +269,7 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
             "mpc": a_star.tolist(),
         },
         "safe": safe_flags,
-        "second_pass": {k: v for k, v in second_pass.items() if v},
+        "second_pass": second_pass,
         "divergence": {
             "dmps_to_mpc": dist_d,
             "cbf_to_mpc": _unit_dist(a_c, a_star),
