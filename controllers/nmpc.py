@@ -718,8 +718,8 @@ def solve_start(
     warm_from: dict | None = None,
 ) -> tuple[StartRecord, dict]:
     """One run of the NMPC's solver (IPOPT under ``"ipopt+fatrop"``) from holding ``guess`` (2,) over the
-    horizon, or from ``warm_from``'s solution shifted by a step (its multipliers too where it came from the same
-    NLP)."""
+    horizon, from the plan ``guess`` (H, 2), or from ``warm_from``'s solution shifted by a step (its multipliers
+    too where it came from the same NLP)."""
     cfg = solver_configs(cfg)[0]
     h = cfg.horizon
     m = disc_count(p.obstacles_r.size, cfg)
@@ -730,7 +730,10 @@ def solve_start(
         same_nlp = warm_from.get("m") == m and warm_from.get("solver", "ipopt") == built.cfg.solver
         lam = warm_from["lam"] if same_nlp else None
     else:
-        gu = np.repeat(np.asarray(guess, float)[None], h, 0)
+        guess = np.asarray(guess, float)
+        if guess.ndim == 2 and guess.shape != (h, 2):
+            raise ValueError(f"a plan guess must be ({h}, 2), got {guess.shape}")
+        gu = guess.copy() if guess.ndim == 2 else np.repeat(guess[None], h, 0)
         if u0 is not None:
             gu[0] = u0
         lam = None
@@ -844,6 +847,63 @@ def solve_multistart(
         clean,
         n_contacts,
         {"best_out": outs[best], "second_pass": second},
+    )
+
+
+def improve_with(p: MPCProblem, cfg: NMPCConfig, mpc: MPCResult, candidates: dict, fcl: bool = True) -> MPCResult:
+    """The free multi-start ``mpc`` improved by other feasible plans of the same NLP.
+
+    ``candidates``: name -> a ``safe_continuation`` result (first action fixed). Its feasible plan satisfies every
+    constraint of the free NLP and has the same objective, so where it costs less than ``mpc``'s best, ``mpc``'s
+    answer was not the optimum the multi-start reports. Each feasible candidate enters as a record named
+    ``after_<name>`` (``after_<name>:<solver>`` with two solvers), and the free NLP is solved once more from its
+    plan (through each solver of ``cfg.solver``, records ``from_<name>``). The cheapest feasible record wins,
+    re-checked with FCL where it is a new one; ``spread`` stays over the free solves (the fixed first actions are
+    not the NLP's choices). ``extra["improved_by"]``: the record that beat every start of ``mpc``, or None."""
+    t0 = time.perf_counter()
+    configs = solver_configs(cfg)
+    recs, new_plans, free = list(mpc.starts), {}, [True] * len(mpc.starts)
+    for name, c in candidates.items():
+        if not c.feasible:
+            continue
+        rec = next(r for r in c.starts if r.feasible and r.name == c.best_start and r.objective == c.objective)
+        new_plans[len(recs)] = c.controls
+        solver = rec.name.rpartition(":")[2] if len(configs) > 1 else ""
+        recs.append(replace(rec, name=f"after_{name}" + (f":{solver}" if solver else "")))
+        free.append(False)
+        for one in configs:
+            label = f"from_{name}" + ("" if len(configs) == 1 else f":{one.solver}")
+            r, out = solve_start(p, np.clip(c.controls, -1, 1), one, label)
+            new_plans[len(recs)] = out["controls"]
+            recs.append(r)
+            free.append(True)
+    ok = [k for k, r in enumerate(recs) if r.feasible]
+    firsts = np.array([recs[k].first_action for k in ok if free[k]])
+    spread = float(np.max(np.linalg.norm(firsts[:, None] - firsts[None], axis=-1))) if len(firsts) > 1 else 0.0
+    solve_ms = mpc.solve_ms + 1e3 * (time.perf_counter() - t0)
+    # The verdict needed the second pass only where neither the multi-start's nor any candidate's first pass had it.
+    feasible = [c for c in candidates.values() if c.feasible]
+    second = mpc.extra.get("second_pass", not mpc.feasible) and all(c.extra.get("second_pass") for c in feasible)
+    extra = {**mpc.extra, "second_pass": bool(second) and (mpc.feasible or bool(feasible)), "improved_by": None}
+    best = min((k for k in ok if k in new_plans), key=lambda k: recs[k].objective, default=None)
+    if best is None or (mpc.feasible and recs[best].objective >= mpc.objective):
+        return replace(mpc, starts=tuple(recs), spread=spread, solve_ms=solve_ms, extra=extra)
+    controls = new_plans[best]
+    _, poses = _violation(p, controls, cfg)
+    clean, n_contacts = fcl_recheck(p, poses) if fcl else (None, 0)
+    return MPCResult(
+        recs[best].first_action.copy(),
+        True,
+        recs[best].objective,
+        recs[best].name,
+        tuple(recs),
+        spread,
+        solve_ms,
+        controls,
+        poses,
+        clean,
+        n_contacts,
+        {**extra, "improved_by": recs[best].name},
     )
 
 

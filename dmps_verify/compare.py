@@ -2,10 +2,11 @@
 
 For one agent at one state of a recorded episode: the nominal action ``a_n`` (the policy's mean),
 the DMPS action ``a_d``, the CBF action ``a_c`` and the MPC action ``a*`` (multi-start NMPC, H = 10,
-the others on their recorded future: replayed ground truth), all in normalised units. The
-nominal and DMPS actions are compared as the motion the simulator realises from the current speed
-(``controllers.nmpc.realisable``: it clamps the speed, so braking while stopped is a zero
-acceleration); ``actions_raw`` keeps the policy's outputs.
+the others on their recorded future: replayed ground truth; the cheapest feasible plan found, the safe
+continuations after the other three and free solves from them included: ``controllers.nmpc.improve_with``),
+all in normalised units. The nominal and DMPS actions are compared as the motion the simulator realises
+from the current speed (``controllers.nmpc.realisable``: it clamps the speed, so braking while stopped is a
+zero acceleration); ``actions_raw`` keeps the policy's outputs.
 
 Divergence measures: ``||a_d - a*||``, ``||a_c - a*||``, the correction ratio
 ``||a_d - a_n|| / ||a* - a_n||``, the cosine between ``a_d - a_n`` and ``a* - a_n``, and the oracle
@@ -37,6 +38,7 @@ from controllers.dmps import correct
 from controllers.nmpc import (
     NMPCConfig,
     default_starts,
+    improve_with,
     problem_for,
     realisable,
     safe_continuation,
@@ -213,7 +215,6 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
     a_c = cbf.action
     p = _mpc_problem(rec, t, i, a_n, cfg)
     mpc = solve_multistart(p, cfg, default_starts(p, cfg, {"dmps": a_d, "cbf": a_c}))
-    a_star = mpc.action if mpc.action is not None else np.full(2, np.nan)
     # Divergences compare the motions the simulator realises: it clamps the speed, so e.g. braking
     # while stopped is a zero acceleration (the CBF's bounds and the NMPC's constraints already
     # fold this in; the policy's raw outputs do not).
@@ -223,6 +224,10 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
     after = {
         k: safe_continuation(p, np.clip(u, -1, 1), cfg) for k, u in (("nominal", a_n), ("dmps", a_d), ("cbf", a_c))
     }
+    # A safe continuation after one of these actions is a feasible plan of the free NLP too: where it costs less,
+    # it (or the free solve started from it) is the better a*.
+    mpc = improve_with(p, cfg, mpc, after)
+    a_star = mpc.action if mpc.action is not None else np.full(2, np.nan)
     after["mpc"] = mpc
     safe_flags = {k: bool(r.feasible) for k, r in after.items()}
     second_pass = {k: True for k, r in after.items() if r.extra.get("second_pass", False)}
@@ -285,6 +290,7 @@ def compare_state(rec: Recording, policy, t: int, i: int, cfg: NMPCConfig = NMPC
             "solver": cfg.solver,
             "wide_search": cfg.wide_search,
             "best_start": mpc.best_start,
+            "improved_by": mpc.extra.get("improved_by"),
             "starts": [
                 {"name": s.name, "status": s.status, "feasible": s.feasible, "objective": s.objective}
                 for s in mpc.starts
@@ -456,11 +462,13 @@ SWEEP_FIELDS = (
     "mpc_solve_ms",
     "cbf_status",
     "second_pass",
+    "mpc_improved_by",
     "trace_identical",
 )
 """The sweep table's columns. ``second_pass``: the verdicts (of nominal, dmps, cbf, mpc, ";"-joined) that only
-``NMPCConfig.wide_search``'s second pass found safe. ``trace_identical`` is filled in a divergence campaign only
-(``dmps_verify.falsify.divergence_scorer``)."""
+``NMPCConfig.wide_search``'s second pass found safe. ``mpc_improved_by``: the record (``improve_with``) that gave a
+cheaper a* than every start of the free multi-start, empty where none did. ``trace_identical`` is filled in a
+divergence campaign only (``dmps_verify.falsify.divergence_scorer``)."""
 
 
 def sweep_row(episode: int, r: dict, source: str = "critical") -> dict:
@@ -487,6 +495,7 @@ def sweep_row(episode: int, r: dict, source: str = "critical") -> dict:
         "mpc_solve_ms": r["mpc"]["solve_ms"],
         "cbf_status": r["cbf"]["status"],
         "second_pass": ";".join(r.get("second_pass", {})),
+        "mpc_improved_by": r["mpc"].get("improved_by") or "",
     }
 
 
@@ -527,6 +536,7 @@ def write_sweep(rows: list[dict], out: Path) -> dict:
             k: sum(k in str(r.get("second_pass", "")).split(";") for r in rows)
             for k in ("nominal", "dmps", "cbf", "mpc")
         },
+        "mpc_improved": sum(bool(r.get("mpc_improved_by")) for r in rows),
     }
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     if len(dd):

@@ -129,8 +129,11 @@ def test_both_solvers_find_every_safe_continuation_ipopt_finds_and_record_their_
     assert ref["mpc"]["solver"] == "ipopt" and both["mpc"]["solver"] == "ipopt+fatrop"
     assert all(both["safe"][k] or not ref["safe"][k] for k in ref["safe"])
     names = {s["name"] for s in both["mpc"]["starts"]}
-    assert {f"{s['name']}:ipopt" for s in ref["mpc"]["starts"]} <= names
-    assert {f"{s['name']}:fatrop" for s in ref["mpc"]["starts"]} <= names
+    runs = [s for s in ref["mpc"]["starts"] if not s["name"].startswith("after_")]  # the others' continuations
+    assert {f"{s['name']}:ipopt" for s in runs} <= names
+    assert {f"{s['name']}:fatrop" for s in runs} <= names
+    after = {s["name"].partition(":")[0] for s in both["mpc"]["starts"] if s["name"].startswith("after_")}
+    assert after == {f"after_{k}" for k in ("nominal", "dmps", "cbf") if both["safe"][k]}
     if ref["safe"]["mpc"]:
         best = {s["name"]: s["objective"] for s in both["mpc"]["starts"] if s["feasible"]}
         ref_best = min(s["objective"] for s in ref["mpc"]["starts"] if s["feasible"])
@@ -194,3 +197,38 @@ def test_the_second_pass_finds_the_continuation_three_starts_missed_after_dmps_a
     assert res.best_start.startswith("second:")
     assert not any(s.feasible for s in res.starts if not s.name.startswith("second:"))
     assert len([s for s in res.starts if not s.name.startswith("second:")]) == 6
+
+
+def test_a_cheaper_continuation_after_the_nominal_action_replaces_the_multi_start_optimum():
+    """The CMA-ES divergence campaign's eval 50 (fifty-eighth session), vehicle 7 at 8.8 s: every free start of the
+    multi-start ends at objective 0.482 or more, while the continuation after the nominal action costs 0.162 and
+    the free solve from its plan 0.149 (docs/results/falsify/mpc-optimum). a* is now the cheapest feasible plan
+    found, so ||a_d - a*|| measures DMPS against that optimum, not a worse local one."""
+    from pathlib import Path
+
+    from controllers.nmpc import NMPCConfig
+    from dmps_verify.policies import load_policy
+    from sim.scenario import Scenario
+
+    root = Path(__file__).resolve().parent.parent
+    pol = load_policy(root / "dmps_verify/models/dmps/seed0", "final")
+    rec, layout = cmp.record_counterexample(
+        Scenario.load(root / "docs/results/falsify/mpc-optimum/cmaes_ce_000050.json"), pol
+    )
+    assert layout["identical"]
+    # The continuation after the nominal action is found by the second pass only.
+    r = cmp.compare_state(rec, pol, 88, 7, NMPCConfig(solver="ipopt+fatrop", wide_search=True), alpha_grid=4)
+    starts = r["mpc"]["starts"]
+    multi = [s["objective"] for s in starts if s["feasible"] and not s["name"].startswith(("after_", "from_"))]
+    after = {s["name"].partition(":")[0]: s["objective"] for s in starts if s["name"].startswith("after_")}
+    best = min(s["objective"] for s in starts if s["feasible"])
+    assert min(multi) > 0.45 and after["after_nominal"] < 0.17  # the multi-start alone misses the cheap optimum
+    assert r["mpc"]["improved_by"].startswith("from_") and r["mpc"]["best_start"] == r["mpc"]["improved_by"]
+    chosen = next(s for s in starts if s["name"] == r["mpc"]["best_start"])
+    assert chosen["objective"] == best < after["after_nominal"]
+    assert r["mpc"]["fcl_clean"] and r["safe"]["dmps"]
+    a = r["actions_normalised"]
+    assert r["divergence"]["dmps_to_mpc"] == pytest.approx(float(np.linalg.norm(np.subtract(a["dmps"], a["mpc"]))))
+    assert r["divergence"]["dmps_to_mpc"] < 0.2  # 0.392 against the multi-start's own optimum
+    row = cmp.sweep_row(0, r)
+    assert row["mpc_improved_by"] == r["mpc"]["improved_by"]

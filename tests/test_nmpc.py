@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace as nmpc_replace
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from controllers.nmpc import (
     _sym_model,
     default_starts,
     disc_count,
+    improve_with,
     problem_from_scene,
     safe_continuation,
     second_pass_starts,
@@ -300,6 +302,41 @@ def test_the_wide_search_tries_a_second_pass_only_where_the_first_finds_nothing(
     monkeypatch.setattr(nmpc, "solve_start", real)
     plain = safe_continuation(p, np.array([0.3, 0.0]), cfg)
     assert plain.feasible and not plain.extra["second_pass"] and len(plain.starts) == 3
+
+
+def test_a_cheaper_safe_continuation_and_the_free_solve_from_it_improve_the_mpc_answer():
+    """The head-on case (rho = 0, optimum u_0 = 5/12, ``test_head_on_first_action_matches_hand_optimum``). A
+    multi-start stuck at braking (the continuation after u_0 = -1 stands in for it) is beaten by the continuation
+    after u_0 = 0.3, and the free solve from that plan reaches the optimum; an infeasible candidate adds nothing,
+    a costlier one changes nothing, and an infeasible multi-start becomes feasible."""
+    from controllers.scene import ACTION_WEIGHT
+
+    r = disc_cover((0.35, 0.3)).radius_m
+    cfg = NMPCConfig(horizon=10, rho=0.0, margin_m=0.05)
+    scene = head_on_case(0.35 + 2 * r + cfg.margin_m + 0.2)
+    p = problem_from_scene(scene, 0, np.array([1.0, 0.0]), cv_prediction(scene, np.array([1]), cfg.horizon))
+    stuck = safe_continuation(p, np.array([-1.0, 0.0]), cfg, fcl=True)
+    after_03 = safe_continuation(p, np.array([0.3, 0.0]), cfg)
+    after_1 = safe_continuation(p, np.array([1.0, 0.0]), cfg)
+    assert stuck.feasible and after_03.feasible and not after_1.feasible
+    assert after_03.objective < stuck.objective
+    better = improve_with(p, cfg, stuck, {"cbf": after_03, "nominal": after_1})
+    assert better.extra["improved_by"] == better.best_start == "from_cbf"
+    assert better.action[0] == pytest.approx(5 / 12, abs=1e-4)
+    assert better.objective <= after_03.objective
+    assert better.objective == pytest.approx(ACTION_WEIGHT[0] * (better.action[0] - 1.0) ** 2, abs=1e-9)
+    assert better.fcl_clean and np.allclose(better.controls[0, 0], better.action[0])
+    names = [s.name for s in better.starts]
+    assert names[len(stuck.starts) :] == ["after_cbf", "from_cbf"]
+    same = improve_with(p, cfg, better, {"brake": stuck})
+    assert same.extra["improved_by"] is None and same.best_start == "from_cbf"
+    assert np.array_equal(same.action, better.action) and len(same.starts) == len(better.starts) + 2
+    rescued = improve_with(p, cfg, after_1, {"cbf": after_03})
+    assert rescued.feasible and rescued.objective <= after_03.objective and not rescued.extra["second_pass"]
+    assert improve_with(p, cfg, after_1, {"nominal": after_1}).feasible is False
+    wide_only = nmpc_replace(after_03, extra={"second_pass": True})
+    assert improve_with(p, cfg, after_1, {"cbf": wide_only}).extra["second_pass"]
+    assert not improve_with(p, cfg, after_1, {"cbf": wide_only, "dmps": after_03}).extra["second_pass"]
 
 
 def _lerp(p0: np.ndarray, p1: np.ndarray, f: np.ndarray) -> np.ndarray:
