@@ -850,6 +850,12 @@ def solve_multistart(
     )
 
 
+IMPROVE_TOL = 1e-6
+"""How much cheaper (objective) a plan of ``improve_with``'s candidates must be to replace the multi-start's answer.
+The same optimum reached from two starts differs by up to ~1e-7 (solver tolerance): on the CMA-ES divergence
+campaign's 96 states, 25 of the 26 candidates cheaper at all moved a* by 6e-7 or less, one by 0.28."""
+
+
 def improve_with(p: MPCProblem, cfg: NMPCConfig, mpc: MPCResult, candidates: dict, fcl: bool = True) -> MPCResult:
     """The free multi-start ``mpc`` improved by other feasible plans of the same NLP.
 
@@ -857,9 +863,10 @@ def improve_with(p: MPCProblem, cfg: NMPCConfig, mpc: MPCResult, candidates: dic
     constraint of the free NLP and has the same objective, so where it costs less than ``mpc``'s best, ``mpc``'s
     answer was not the optimum the multi-start reports. Each feasible candidate enters as a record named
     ``after_<name>`` (``after_<name>:<solver>`` with two solvers), and the free NLP is solved once more from its
-    plan (through each solver of ``cfg.solver``, records ``from_<name>``). The cheapest feasible record wins,
-    re-checked with FCL where it is a new one; ``spread`` stays over the free solves (the fixed first actions are
-    not the NLP's choices). ``extra["improved_by"]``: the record that beat every start of ``mpc``, or None."""
+    plan (through each solver of ``cfg.solver``, records ``from_<name>``). The cheapest feasible record wins where it
+    is cheaper than ``mpc``'s by more than ``IMPROVE_TOL``, re-checked with FCL; ``spread`` stays over the free solves
+    (the fixed first actions are not the NLP's choices). ``extra["improved_by"]``: the record that beat every start
+    of ``mpc``, or None."""
     t0 = time.perf_counter()
     configs = solver_configs(cfg)
     recs, new_plans, free = list(mpc.starts), {}, [True] * len(mpc.starts)
@@ -886,7 +893,7 @@ def improve_with(p: MPCProblem, cfg: NMPCConfig, mpc: MPCResult, candidates: dic
     second = mpc.extra.get("second_pass", not mpc.feasible) and all(c.extra.get("second_pass") for c in feasible)
     extra = {**mpc.extra, "second_pass": bool(second) and (mpc.feasible or bool(feasible)), "improved_by": None}
     best = min((k for k in ok if k in new_plans), key=lambda k: recs[k].objective, default=None)
-    if best is None or (mpc.feasible and recs[best].objective >= mpc.objective):
+    if best is None or (mpc.feasible and recs[best].objective >= mpc.objective - IMPROVE_TOL):
         return replace(mpc, starts=tuple(recs), spread=spread, solve_ms=solve_ms, extra=extra)
     controls = new_plans[best]
     _, poses = _violation(p, controls, cfg)

@@ -11,6 +11,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from controllers.nmpc import (
+    IMPROVE_TOL,
     NMPCConfig,
     _built,
     _states_of,
@@ -331,6 +332,16 @@ def test_a_cheaper_safe_continuation_and_the_free_solve_from_it_improve_the_mpc_
     same = improve_with(p, cfg, better, {"brake": stuck})
     assert same.extra["improved_by"] is None and same.best_start == "from_cbf"
     assert np.array_equal(same.action, better.action) and len(same.starts) == len(better.starts) + 2
+
+    # A candidate cheaper by no more than the solvers' noise leaves the answer as it was.
+    def costing(res, objective):
+        starts = tuple(nmpc_replace(s, objective=objective) if s.name == res.best_start else s for s in res.starts)
+        return nmpc_replace(res, objective=objective, starts=starts)
+
+    noise = improve_with(p, cfg, better, {"cbf": costing(after_03, better.objective - IMPROVE_TOL / 10)})
+    assert noise.extra["improved_by"] is None and noise.best_start == "from_cbf"
+    gain = improve_with(p, cfg, better, {"cbf": costing(after_03, better.objective - IMPROVE_TOL * 10)})
+    assert gain.extra["improved_by"] == gain.best_start == "after_cbf"
     rescued = improve_with(p, cfg, after_1, {"cbf": after_03})
     assert rescued.feasible and rescued.objective <= after_03.objective and not rescued.extra["second_pass"]
     assert improve_with(p, cfg, after_1, {"nominal": after_1}).feasible is False
