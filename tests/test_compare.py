@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,9 +15,24 @@ from controllers.nmpc import problem_from_scene, realisable
 from controllers.scene import cv_prediction, scene_from_agents
 from dmps_verify import compare as cmp
 from dmps_verify.cli import main
-from dmps_verify.policies import default_policy
+from dmps_verify.policies import default_policy, load_policy
+from dmps_verify.recordings import load_recording
 from sim.config import SimConfig
-from sim.scenario import generate
+from sim.scenario import Scenario, generate
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def confirmed_recording(seed: str, ce: str):
+    """DMPS ``seed``'s policy and the saved trace (tests/data/recordings, scripts/save_recording.py) of the
+    counterexample ``ce`` under docs/results/falsify: the trace whose digest the campaign's FCL check confirmed,
+    whatever this machine's replay of the spawn timings gives."""
+    pol = load_policy(ROOT / "dmps_verify/models/dmps" / seed, "final")
+    path = ROOT / "docs/results/falsify" / ce
+    rec, _ = load_recording(ROOT / "tests/data/recordings", path.stem, pol.cfg)
+    assert rec.trace_sha256() == Scenario.load(path).notes["falsification"]["trace_sha256"]
+    return pol, rec
+
 
 CLASSES = {"safe and close", "over-corrected", "under-corrected", "wrong direction", "no safe action"}
 
@@ -175,18 +191,11 @@ def test_the_oracle_alpha_is_the_first_safe_alpha_on_a_scan_that_holds_dmps_own(
 def test_the_second_pass_finds_the_continuation_three_starts_missed_after_dmps_action():
     """Seed 2's uniform divergence campaign, eval 150, vehicle 7 at 8.3 s: after DMPS's action no start of the first
     pass (three, through IPOPT and Fatrop) is feasible; the second pass (NMPCConfig.wide_search) finds a
-    continuation that the exact model and FCL both pass (docs/RESULTS.md)."""
-    from pathlib import Path
-
+    continuation that the exact model and FCL both pass (docs/RESULTS.md). The state is the confirmed trace's,
+    saved (``confirmed_recording``), since a replay on another CPU drifts from it."""
     from controllers.nmpc import NMPCConfig, safe_continuation
-    from dmps_verify.policies import load_policy
-    from sim.scenario import Scenario
 
-    root = Path(__file__).resolve().parent.parent
-    pol = load_policy(root / "dmps_verify/models/dmps/seed2", "final")
-    scen = Scenario.load(root / "docs/results/falsify/solver-disagreement/seed2_ce_000150.json")
-    rec, layout = cmp.record_counterexample(scen, pol)
-    assert layout["identical"]
+    pol, rec = confirmed_recording("seed2", "solver-disagreement/seed2_ce_000150.json")
     t, i = 83, 7
     mask = pol.correction_mask(torch.as_tensor(True), rec.low[i], rec.high[i])
     a_d = correct(pol.agents.dmps, rec.obs[t][i][None], rec.nominal[t][i][None], mask).corrected[0].double().numpy()
@@ -204,18 +213,9 @@ def test_a_cheaper_continuation_after_the_nominal_action_replaces_the_multi_star
     multi-start ends at objective 0.482 or more, while the continuation after the nominal action costs 0.162 and
     the free solve from its plan 0.149 (docs/results/falsify/mpc-optimum). a* is now the cheapest feasible plan
     found, so ||a_d - a*|| measures DMPS against that optimum, not a worse local one."""
-    from pathlib import Path
-
     from controllers.nmpc import NMPCConfig
-    from dmps_verify.policies import load_policy
-    from sim.scenario import Scenario
 
-    root = Path(__file__).resolve().parent.parent
-    pol = load_policy(root / "dmps_verify/models/dmps/seed0", "final")
-    rec, layout = cmp.record_counterexample(
-        Scenario.load(root / "docs/results/falsify/mpc-optimum/cmaes_ce_000050.json"), pol
-    )
-    assert layout["identical"]
+    pol, rec = confirmed_recording("seed0", "mpc-optimum/cmaes_ce_000050.json")
     # The continuation after the nominal action is found by the second pass only.
     r = cmp.compare_state(rec, pol, 88, 7, NMPCConfig(solver="ipopt+fatrop", wide_search=True), alpha_grid=4)
     starts = r["mpc"]["starts"]

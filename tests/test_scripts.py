@@ -292,13 +292,17 @@ def test_divergence_rerun_diff_reports_traces_moved_states_and_unsafe_episodes(t
 def test_solver_disagreement_shows_a_safe_continuation_ipopt_misses():
     """Seed 0's uniform divergence campaign, eval 97 at 10.2 s, agent 5 (a vehicle): every start of IPOPT's
     continuation after DMPS's action ends in local infeasibility, while Fatrop's brake-after start returns a
-    solution that the exact model and FCL both pass (docs/RESULTS.md)."""
+    solution that the exact model and FCL both pass (docs/RESULTS.md). On the confirmed trace, saved, since a
+    replay on another CPU drifts from it."""
     ce = ROOT / "docs/results/falsify/solver-disagreement/seed0_ce_000097.json"
-    done = script("solver_disagreement.py", str(ROOT / "dmps_verify/models/dmps/seed0"), f"{ce}:10.2:5")
+    saved = str(ROOT / "tests/data/recordings")
+    done = script(
+        "solver_disagreement.py", "--recordings", saved, str(ROOT / "dmps_verify/models/dmps/seed0"), f"{ce}:10.2:5"
+    )
     assert done.returncode == 0, done.stderr
     (line,) = [s for s in done.stdout.splitlines() if s.startswith("{")]
     rep = json.loads(line)
-    assert rep["vehicle"] and rep["trace_identical"]
+    assert rep["vehicle"] and rep["trace_identical"] and rep["trace"] == "saved"
     ipopt, fatrop = rep["ipopt"]["after_dmps"], rep["fatrop"]["after_dmps"]
     assert not ipopt["feasible"] and all(s[0] == "Infeasible_Problem_Detected" for s in ipopt["starts"].values())
     assert fatrop["feasible"] and fatrop["fcl_clean"] and fatrop["starts"]["brake_after"][1:] == [True, 0.0]
