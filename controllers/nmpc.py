@@ -831,22 +831,28 @@ def solve_multistart(
     best = min(feas, key=lambda k: recs[k].objective)
     firsts = np.array([recs[k].first_action for k in feas])
     spread = float(np.max(np.linalg.norm(firsts[:, None] - firsts[None], axis=-1))) if len(feas) > 1 else 0.0
-    controls = outs[best]["controls"]
+    extra = {"best_out": outs[best], "second_pass": second}
+    return _answer(p, cfg, recs, best, outs[best]["controls"], spread, total_ms, extra, fcl)
+
+
+def _answer(p: MPCProblem, cfg: NMPCConfig, recs, best: int, controls, spread, solve_ms, extra, fcl) -> MPCResult:
+    """The feasible answer of record ``recs[best]`` and its plan ``controls``, re-checked with FCL where ``fcl``."""
     _, poses = _violation(p, controls, cfg)
     clean, n_contacts = fcl_recheck(p, poses) if fcl else (None, 0)
+    rec = recs[best]
     return MPCResult(
-        recs[best].first_action.copy(),
+        rec.first_action.copy(),
         True,
-        recs[best].objective,
-        recs[best].name,
+        rec.objective,
+        rec.name,
         tuple(recs),
         spread,
-        total_ms,
+        solve_ms,
         controls,
         poses,
         clean,
         n_contacts,
-        {"best_out": outs[best], "second_pass": second},
+        extra,
     )
 
 
@@ -895,23 +901,8 @@ def improve_with(p: MPCProblem, cfg: NMPCConfig, mpc: MPCResult, candidates: dic
     best = min((k for k in ok if k in new_plans), key=lambda k: recs[k].objective, default=None)
     if best is None or (mpc.feasible and recs[best].objective >= mpc.objective - IMPROVE_TOL):
         return replace(mpc, starts=tuple(recs), spread=spread, solve_ms=solve_ms, extra=extra)
-    controls = new_plans[best]
-    _, poses = _violation(p, controls, cfg)
-    clean, n_contacts = fcl_recheck(p, poses) if fcl else (None, 0)
-    return MPCResult(
-        recs[best].first_action.copy(),
-        True,
-        recs[best].objective,
-        recs[best].name,
-        tuple(recs),
-        spread,
-        solve_ms,
-        controls,
-        poses,
-        clean,
-        n_contacts,
-        {**extra, "improved_by": recs[best].name},
-    )
+    extra["improved_by"] = recs[best].name
+    return _answer(p, cfg, recs, best, new_plans[best], spread, solve_ms, extra, fcl)
 
 
 def fcl_recheck(p: MPCProblem, ego_poses: np.ndarray) -> tuple[bool, int]:
