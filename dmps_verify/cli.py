@@ -473,6 +473,36 @@ def _load_compare_policy(checkpoint_dir: str | None):
     return load_policy(checkpoint_dir, name)
 
 
+def _saved_counterexample_trace(path: str, scenario: str, scen, policy) -> tuple:
+    """``--recording``: the confirmed trace of the counterexample file ``scenario``, read from a recording saved
+    by ``scripts/save_recording.py`` (``dmps_verify.recordings``) instead of replayed, and its layout record.
+    Refused unless the file is a counterexample, the policy is the controller its campaign ran, and the
+    recording's trace is the one FCL confirmed (equal digests)."""
+    from dmps_verify.recordings import RecordingError, load_recording
+
+    notes = scen.notes.get("falsification")
+    if not isinstance(notes, dict) or "trace_sha256" not in notes:
+        raise UsageError(f"--recording stands in for a counterexample's replay; {scenario} is not a counterexample")
+    ran = notes.get("campaign", {}).get("controller", "")
+    if ran and ran != f"{policy.variant}:{policy.sha256}":
+        raise UsageError(f"{scenario} was found under {ran}, not the policy loaded ({policy.variant}:{policy.sha256})")
+    file = Path(path)
+    name = file.stem if file.suffix in (".safetensors", ".json") else file.name
+    try:
+        rec, info = load_recording(file.parent, name, policy.cfg)
+    except RecordingError as exc:
+        raise UsageError(str(exc)) from None
+    if info["trace_sha256"] != notes["trace_sha256"]:
+        raise UsageError(f"{path}: a recording of another trace than {scenario}'s confirmed one")
+    first, stop = info["steps"]
+    return rec, {
+        "recording": str(file.parent / name),
+        "recorded_on": info.get("cpu", ""),
+        "saved_steps": [first, stop - 1],
+        "identical": True,
+    }
+
+
 def cmd_compare(args) -> int:
     from rich.progress import Progress
 
@@ -487,6 +517,8 @@ def cmd_compare(args) -> int:
         raise UsageError(f"compare needs a DMPS policy; {args.checkpoint or 'the default'} is {policy.variant!r}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.episodes and args.recording:
+        raise UsageError("--recording gives one counterexample's trace; a sweep (--episodes) records its own")
     if args.episodes:
         with Progress(console=err_console, transient=True) as bar:
             task = bar.add_task("critical states", total=args.max_states)
@@ -517,21 +549,26 @@ def cmd_compare(args) -> int:
     if args.agent is None or args.t is None:
         raise UsageError("compare needs --agent and --t (or --episodes N for a sweep)")
     scen = generate(args.scenario, args.seed) if args.scenario in DENSITIES else Scenario.load(args.scenario)
-    rec, layout = cmp.record_counterexample(scen, policy)
+    if args.recording:
+        rec, layout = _saved_counterexample_trace(args.recording, args.scenario, scen, policy)
+    else:
+        rec, layout = cmp.record_counterexample(scen, policy)
     if layout is not None and not layout["identical"]:
         err_console.print(
             f"warning: {args.scenario}: recorded at its campaign's batch layout ({layout['batch_row']} of"
             f" {layout['batch_size']}, {layout['torch_threads']} threads), the trace differs from the confirmed one"
-            " (another controller or machine?); the states compared are this recording's"
+            " (another controller or machine?); the states compared are this recording's. To compare the"
+            " confirmed states, pass --recording with the trace saved where the replay is identical"
+            " (scripts/save_recording.py)"
         )
     step = int(round(args.t / rec.cfg.dt_s))
     if not 0 <= step < len(rec.scenes):
         raise UsageError(f"--t {args.t} is outside the episode (0 to {(len(rec.scenes) - 1) * rec.cfg.dt_s:.1f} s)")
     try:
         res = cmp.compare_state(rec, policy, step, args.agent, nmpc)
-    except ValueError as exc:
+        grid = cmp.safe_set_map(rec, step, args.agent, nmpc, n=args.grid)
+    except (ValueError, IndexError) as exc:  # IndexError: a step that a saved recording does not hold
         raise UsageError(str(exc)) from None
-    grid = cmp.safe_set_map(rec, step, args.agent, nmpc, n=args.grid)
     png = cmp.plot_safe_set(grid, res, out / "safe_set.png")
     res["safe_set"] = {"grid": args.grid, "safe_share": float(grid["safe"].mean()), "png": png.name}
     res["counterexample_trace"] = layout
@@ -891,6 +928,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--grid", type=int, default=21, help="safe-set map cells per axis")
     s.add_argument("--episodes", type=int, help="sweep the critical states of N episodes instead")
     s.add_argument("--max-states", type=int, default=60, help="sweep: states compared in all")
+    s.add_argument(
+        "--recording",
+        help="a saved recording of the counterexample given as --scenario (scripts/save_recording.py): its"
+        " confirmed trace is read instead of replayed, so that the state is the same on any CPU",
+    )
     _nmpc_solver_argument(
         s,
         "the NMPC's solver for the MPC-optimal action and every safe-continuation test (ipopt+fatrop: every "

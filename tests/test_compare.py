@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
@@ -16,9 +18,10 @@ from controllers.scene import cv_prediction, scene_from_agents
 from dmps_verify import compare as cmp
 from dmps_verify.cli import main
 from dmps_verify.policies import default_policy, load_policy
-from dmps_verify.recordings import load_recording
+from dmps_verify.recordings import load_recording, save_recording
 from sim.config import SimConfig
 from sim.scenario import Scenario, generate
+from sim.spaces import denormalize_action
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -232,3 +235,73 @@ def test_a_cheaper_continuation_after_the_nominal_action_replaces_the_multi_star
     assert r["divergence"]["dmps_to_mpc"] < 0.2  # 0.392 against the multi-start's own optimum
     row = cmp.sweep_row(0, r)
     assert row["mpc_improved_by"] == r["mpc"]["improved_by"]
+
+
+def test_compare_cli_compares_the_state_of_the_saved_recording_not_of_a_replay(tmp_path, monkeypatch):
+    """``--recording`` reads the trace instead of replaying the counterexample's spawn timings: a file whose
+    confirmed digest is that of another episode (here light seed 3's, the file holding seed 4's timings) is
+    compared at the recording's state, where a replay gives seed 4's."""
+    monkeypatch.setattr(cmp, "compare_state", functools.partial(cmp.compare_state, alpha_grid=2))  # a coarse oracle
+    pol = default_policy()
+    rec = cmp.record_episode(generate("light", 3), pol)
+    save_recording(rec, tmp_path, "ep", range(40, 41))
+    notes = {"trace_sha256": rec.trace_sha256(), "batch_size": 1, "batch_row": 0}
+    notes["campaign"] = {"controller": f"{pol.variant}:{pol.sha256}"}
+    ce = tmp_path / "ce.json"
+    dataclasses.replace(generate("light", 4), notes={"falsification": notes}).save(ce)
+    i = int(np.nonzero(rec.scenes[40].active)[0][0])
+    run = ["compare", "--scenario", str(ce), "--agent", str(i), "--t", "4.0", "--grid", "2"]
+    assert main([*run, "--recording", str(tmp_path / "ep.json"), "--out", str(tmp_path / "saved")]) == 0
+    saved = json.loads((tmp_path / "saved" / "compare.json").read_text())
+    assert saved["counterexample_trace"]["recording"] == str(tmp_path / "ep")
+    nominal = denormalize_action(rec.nominal[40][i].double(), rec.low[i].double(), rec.high[i].double())
+    assert saved["actions_raw"]["nominal"] == pytest.approx(nominal.tolist())
+    replay, layout = cmp.record_counterexample(Scenario.load(ce), pol)  # what the CLI compares without it
+    assert not layout["identical"]
+    assert not torch.equal(replay.obs[40][i], rec.obs[40][i])
+
+
+@pytest.mark.slow
+def test_compare_cli_reads_a_counterexamples_confirmed_trace_from_its_saved_recording(tmp_path, monkeypatch):
+    """``--recording``: the state compared is the confirmed trace's, read from the saved recording, not a replay
+    (which drifts on another CPU); the step must be one the recording holds."""
+    monkeypatch.setattr(cmp, "compare_state", functools.partial(cmp.compare_state, alpha_grid=2))  # a coarse oracle
+    ce = ROOT / "docs/results/falsify/mpc-optimum/cmaes_ce_000050.json"
+    saved = ROOT / "tests/data/recordings/cmaes_ce_000050.safetensors"
+    args = ["compare", "--scenario", str(ce), "--recording", str(saved), "--agent", "7", "--grid", "2"]
+    assert main([*args, "--t", "8.8", "--out", str(tmp_path)]) == 0
+    out = json.loads((tmp_path / "compare.json").read_text())
+    trace = out["counterexample_trace"]
+    assert trace["identical"] and trace["recording"] == str(saved.with_suffix("")) and trace["saved_steps"] == [88, 88]
+    pol, rec = confirmed_recording("seed0", "mpc-optimum/cmaes_ce_000050.json")
+    nominal = denormalize_action(rec.nominal[88][7].double(), rec.low[7].double(), rec.high[7].double())
+    assert out["actions_raw"]["nominal"] == pytest.approx(nominal.tolist())
+    assert main([*args, "--t", "8.6", "--out", str(tmp_path / "off")]) == 2  # step 86 is not saved
+    assert not (tmp_path / "off" / "compare.json").exists()
+
+
+def test_compare_cli_refuses_a_recording_that_is_not_the_counterexamples(tmp_path, capsys):
+    ce = str(ROOT / "docs/results/falsify/mpc-optimum/cmaes_ce_000050.json")
+    data = ROOT / "tests/data/recordings"
+    run = ["compare", "--agent", "7", "--t", "8.8", "--out", str(tmp_path)]
+    cases = [
+        (["--scenario", ce, "--recording", str(data / "seed0_ce_000097")], "another trace"),
+        (["--scenario", "light", "--recording", str(data / "cmaes_ce_000050")], "not a counterexample"),
+        (
+            [
+                "--scenario",
+                ce,
+                "--recording",
+                str(data / "cmaes_ce_000050"),
+                "--checkpoint",
+                "dmps_verify/models/dmps/seed2",
+            ],
+            "not the policy loaded",
+        ),
+        (["--scenario", ce, "--recording", str(data / "missing")], "missing"),
+        (["--scenario", ce, "--recording", str(data / "cmaes_ce_000050"), "--episodes", "2"], "a sweep"),
+    ]
+    for extra, says in cases:
+        assert main([*run, *extra]) == 2
+        assert says in capsys.readouterr().err
+    assert not (tmp_path / "compare.json").exists()
