@@ -511,14 +511,14 @@ def cmd_compare(args) -> int:
     from dmps_verify import compare as cmp
     from sim.scenario import DENSITIES, Scenario, generate
 
+    if args.episodes and args.recording:
+        raise UsageError("--recording gives one counterexample's trace; a sweep (--episodes) records its own")
     nmpc = NMPCConfig(solver=args.nmpc_solver, wide_search=args.nmpc_wide_search)
     policy = _load_compare_policy(args.checkpoint)
     if not variant_spec(policy.variant).uses_dmps_model:
         raise UsageError(f"compare needs a DMPS policy; {args.checkpoint or 'the default'} is {policy.variant!r}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    if args.episodes and args.recording:
-        raise UsageError("--recording gives one counterexample's trace; a sweep (--episodes) records its own")
     if args.episodes:
         with Progress(console=err_console, transient=True) as bar:
             task = bar.add_task("critical states", total=args.max_states)
