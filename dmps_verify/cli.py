@@ -478,14 +478,16 @@ def _saved_counterexample_trace(path: str, scenario: str, scen, policy) -> tuple
     by ``scripts/save_recording.py`` (``dmps_verify.recordings``) instead of replayed, and its layout record.
     Refused unless the file is a counterexample, the policy is the controller its campaign ran, and the
     recording's trace is the one FCL confirmed (equal digests)."""
+    from dmps_verify.falsify import policy_identity
     from dmps_verify.recordings import RecordingError, load_recording
+    from falsification.campaign import counterexample_notes
 
-    notes = scen.notes.get("falsification")
-    if not isinstance(notes, dict) or "trace_sha256" not in notes:
+    notes = counterexample_notes(scen)
+    if notes is None:
         raise UsageError(f"--recording stands in for a counterexample's replay; {scenario} is not a counterexample")
-    ran = notes.get("campaign", {}).get("controller", "")
-    if ran and ran != f"{policy.variant}:{policy.sha256}":
-        raise UsageError(f"{scenario} was found under {ran}, not the policy loaded ({policy.variant}:{policy.sha256})")
+    ran, loaded = notes.get("campaign", {}).get("controller", ""), policy_identity(policy)
+    if ran and ran != loaded:
+        raise UsageError(f"{scenario} was found under {ran}, not the policy loaded ({loaded})")
     file = Path(path)
     name = file.stem if file.suffix in (".safetensors", ".json") else file.name
     try:
@@ -834,15 +836,49 @@ def _falsify(args, config, base, choice, out: Path, backend) -> int:
 
 
 def cmd_replay(args) -> int:
-    from dmps_verify.falsify import choose_controller, replay
+    from dmps_verify.falsify import choose_controller, replay_record, replay_report
 
     try:
         choice = choose_controller(args.controller, args.checkpoint or None)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    result = replay(args.file, choice)
+    rec, conf, notes = replay_record(args.file, choice)
+    result = replay_report(args.file, rec, conf, notes)
+    if args.render:
+        result["render"] = str(
+            _render_replay(rec, conf, choice.cfg.dt_s, Path(args.out) / f"{Path(args.file).stem}.{args.render}")
+        )
     console.print_json(json.dumps(result))
     return 0 if result["identical"] else 1
+
+
+def _render_replay(rec, conf, dt_s: float, target: Path) -> Path:
+    """Draws a replayed counterexample: its first contact's two agents outlined, the frame of that contact
+    for a PNG; a clear trace draws with no pair marked (and a PNG shows its last frame)."""
+    from sim.map import arterial_map
+    from sim.render import render_episode
+
+    target.parent.mkdir(parents=True, exist_ok=True)
+    highlight, step, note = (), None, "no contact"
+    if conf.contacts:
+        first = min(conf.contacts, key=lambda c: (c.step, c.time_of_contact))
+        slot_of = {int(a): k for k, a in enumerate(rec.slot_agent) if a >= 0}
+        highlight = (slot_of[first.agent_i], slot_of[first.agent_j])
+        step = first.step
+        note = f"agents {first.agent_i}, {first.agent_j}: {first.kind} {first.pair} contact at {step * dt_s:.1f} s"
+    return render_episode(
+        arterial_map(),
+        rec.poses,
+        rec.status,
+        rec.is_vehicle,
+        rec.half,
+        target,
+        dt_s,
+        highlight=highlight,
+        png_step=step,
+        note=note,
+        focus_m=12.0,
+    )
 
 
 def _nmpc_solver_argument(s: argparse.ArgumentParser, help_text: str, wide_search: bool = False) -> None:
@@ -857,7 +893,13 @@ def _nmpc_solver_argument(s: argparse.ArgumentParser, help_text: str, wide_searc
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dmps-verify", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="dmps-verify",
+        description="Safety checks of learned multi-agent controllers (DMPS-MAPPO and its baselines) at an"
+        " unsignalised intersection: simulate, train, evaluate, compare against the CBF-QP and the NMPC, falsify.",
+        epilog="Start with: dmps-verify falsify --budget 256 --out runs/demo (a CMA-ES campaign against the"
+        " shipped DMPS-MAPPO, every collision confirmed by FCL). Exit codes: 0 success, 2 invalid input.",
+    )
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("simulate", help="run episodes and write metrics.json")
@@ -1013,7 +1055,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("replay", help="re-simulate a counterexample file to its identical trace")
     s.add_argument("file")
     s.add_argument("--controller", default="policy", help="as for falsify")
-    s.add_argument("--checkpoint", default="")
+    s.add_argument("--checkpoint", default="", help="with --controller policy: a training output folder")
+    s.add_argument(
+        "--render",
+        choices=("gif", "png"),
+        help="also draw the replayed trace, the first contact's pair outlined (png: the frame of that contact)",
+    )
+    s.add_argument("--out", default="runs/replay", help="with --render: the folder for <file stem>.gif/.png")
     s.set_defaults(func=cmd_replay)
 
     s = sub.add_parser("bench", help="benchmarks (sim, dmps, safety, train, falsify)")

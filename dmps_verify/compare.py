@@ -45,6 +45,7 @@ from controllers.nmpc import (
     solve_multistart,
 )
 from controllers.scene import Scene, replay_prediction, scene_from_state
+from falsification.campaign import counterexample_notes
 from falsification.rollout import layout_batch, torch_threads, trace_digest
 from sim.env import IntersectionEnv
 from sim.scenario import Scenario
@@ -144,8 +145,8 @@ def record_counterexample(scenario: Scenario, policy) -> tuple[Recording, dict |
     Returns the recording and, for a counterexample, ``{"batch_size", "batch_row", "torch_threads",
     "identical"}``: whether the recorded trace equals the stored one bit for bit (it cannot under another
     controller or machine). Any other scenario is recorded alone, with None."""
-    notes = scenario.notes.get("falsification")
-    if not isinstance(notes, dict) or "trace_sha256" not in notes:
+    notes = counterexample_notes(scenario)
+    if notes is None:
         return record_episode(scenario, policy), None
     size, row = int(notes["batch_size"]), int(notes["batch_row"])
     threads = int(notes.get("torch_threads", torch.get_num_threads()))

@@ -15,8 +15,9 @@ import torch
 
 from dmps_verify.evaluate import code_fingerprint, import_closure, sources_digest
 from dmps_verify.simulate import make_controller
-from falsification.confirm import confirm
-from falsification.rollout import replay_layout, torch_threads
+from falsification.campaign import counterexample_notes
+from falsification.confirm import Confirmation, confirm
+from falsification.rollout import EpisodeRecord, replay_layout, torch_threads
 from falsification.store import EvalRow
 from sim.config import SimConfig
 from sim.scenario import DENSITIES, Scenario, ScenarioError, generate
@@ -31,13 +32,18 @@ class ControllerChoice:
     identity: str
 
 
+def policy_identity(policy) -> str:
+    """The name a trained policy has in a campaign: its variant and checkpoint sha256."""
+    return f"{policy.variant}:{policy.sha256}"
+
+
 def choose_controller(name: str, checkpoint: str | None) -> ControllerChoice:
     """Builds the controller the CLI names; trained policies bring their own SimConfig."""
     cfg = SimConfig()
     ctl = make_controller(name, cfg, checkpoint)
     if not hasattr(ctl, "args"):
         return ControllerChoice(ctl, cfg, name)
-    return ControllerChoice(ctl, ctl.cfg, f"{ctl.variant}:{ctl.sha256}")
+    return ControllerChoice(ctl, ctl.cfg, policy_identity(ctl))
 
 
 def build_controller(name: str, checkpoint: str | None) -> tuple:
@@ -129,15 +135,14 @@ def campaign_plot(rows: list[EvalRow], path: str | Path, title: str) -> Path:
     return path
 
 
-def replay(path: str | Path, choice: ControllerChoice) -> dict:
+def replay_record(path: str | Path, choice: ControllerChoice) -> tuple[EpisodeRecord, Confirmation, dict]:
     """Re-simulates a counterexample file at its recorded batch layout and torch thread count, and
-    re-checks it with FCL.
+    re-checks it with FCL: the replayed episode, its confirmation and the file's ``notes.falsification``.
 
-    Returns the recorded and replayed trace digests and verdicts; ``identical`` is the verdict.
     Raises ScenarioError when the file is no counterexample or names another controller."""
     scen = Scenario.load(path)
-    notes = scen.notes.get("falsification")
-    if not isinstance(notes, dict) or "trace_sha256" not in notes:
+    notes = counterexample_notes(scen)
+    if notes is None:
         raise ScenarioError("notes.falsification", "missing: this scenario file is not a campaign's counterexample")
     recorded = notes["campaign"].get("controller", "")
     if recorded != choice.identity:
@@ -155,7 +160,12 @@ def replay(path: str | Path, choice: ControllerChoice) -> dict:
             int(notes["batch_size"]),
             int(notes["batch_row"]),
         )
-    conf = confirm(rec)
+    return rec, confirm(rec), notes
+
+
+def replay_report(path: str | Path, rec: EpisodeRecord, conf: Confirmation, notes: dict) -> dict:
+    """``replay``'s answer from ``replay_record``'s: the recorded and replayed trace digests and verdicts;
+    ``identical`` is the verdict."""
     digest = rec.trace_sha256()
     return {
         "file": str(path),
@@ -167,6 +177,12 @@ def replay(path: str | Path, choice: ControllerChoice) -> dict:
         "weighted_robustness": rec.weighted,
         "identical": digest == notes["trace_sha256"] and conf.verdict == notes["verdict"],
     }
+
+
+def replay(path: str | Path, choice: ControllerChoice) -> dict:
+    """Re-simulates a counterexample file (``replay_record``) and reports whether its trace and FCL verdict
+    are the recorded ones (``replay_report``)."""
+    return replay_report(path, *replay_record(path, choice))
 
 
 def divergence_stage(

@@ -191,6 +191,13 @@ def write_counterexample(row: EvalRow, scen: Scenario, config: CampaignConfig, o
     return path
 
 
+def counterexample_notes(scen: Scenario) -> dict | None:
+    """The ``notes.falsification`` block ``write_counterexample`` wrote, or None when ``scen`` is no campaign's
+    counterexample (no such block, or one without the trace digest a replay is checked against)."""
+    notes = scen.notes.get("falsification")
+    return notes if isinstance(notes, dict) and "trace_sha256" in notes else None
+
+
 def run_campaign(
     config: CampaignConfig,
     base: Scenario,

@@ -96,11 +96,19 @@ def render_episode(
     path: str | Path,
     dt_s: float,
     every: int = 2,
+    highlight: tuple[int, ...] = (),
+    png_step: int | None = None,
+    note: str = "",
+    focus_m: float | None = None,
 ) -> Path:
-    """Animates a recorded episode to a GIF (or a PNG of the last frame for ``.png`` paths).
+    """Animates a recorded episode to a GIF (or a PNG of one frame for ``.png`` paths).
 
     Args:
         poses: (T, N, 3) x, y, heading; status: (T, N) status codes; half: (N, 2).
+        highlight: slots drawn with a thick magenta outline (a counterexample's colliding pair).
+        png_step: the step a PNG shows (default: the last frame).
+        note: added to every frame's title.
+        focus_m: for a PNG with ``highlight``, the half width of a view centred on the highlighted agents.
     """
     from matplotlib.animation import FuncAnimation, PillowWriter
 
@@ -110,7 +118,15 @@ def render_episode(
     patches = []
     for k in range(poses.shape[1]):
         colour = "tab:blue" if is_vehicle[k] else "tab:orange"
-        p = Polygon(np.zeros((4, 2)), closed=True, fc=colour, ec="k", lw=0.5, visible=False)
+        marked = k in highlight
+        p = Polygon(
+            np.zeros((4, 2)),
+            closed=True,
+            fc=colour,
+            ec="m" if marked else "k",
+            lw=2.5 if marked else 0.5,
+            visible=False,
+        )
         ax.add_patch(p)
         patches.append(p)
     title = ax.set_title("")
@@ -122,12 +138,17 @@ def render_episode(
             if st in (1, 3, 4):
                 p.set_xy(_box(*poses[t, k], *half[k]))
                 p.set_facecolor({3: "red", 4: "grey"}.get(st, "tab:blue" if is_vehicle[k] else "tab:orange"))
-        title.set_text(f"t = {t * dt_s:5.1f} s   (red: collided)")
+        title.set_text(f"t = {t * dt_s:5.1f} s   (red: collided){'   ' + note if note else ''}")
         return patches
 
     frames = list(range(0, poses.shape[0], every))
     if path.suffix == ".png":
-        draw(frames[-1] if frames else 0)
+        shown = png_step if png_step is not None else (frames[-1] if frames else 0)
+        draw(shown)
+        if focus_m is not None and highlight:
+            cx, cy = poses[shown, list(highlight), :2].mean(axis=0)
+            ax.set_xlim(cx - focus_m, cx + focus_m)
+            ax.set_ylim(cy - focus_m / 2, cy + focus_m / 2)
         fig.savefig(path, dpi=110)
     else:
         anim = FuncAnimation(fig, draw, frames=frames, blit=False)

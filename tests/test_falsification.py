@@ -6,6 +6,8 @@ import dataclasses
 import json
 import math
 import sqlite3
+from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -15,14 +17,27 @@ from hypothesis import strategies as st
 
 import falsification.backends as backends_mod
 import falsification.store as store_mod
+import sim.render as render_module
 from controllers.scripted import scripted_action
 from dmps_verify.cli import main
 from dmps_verify.compare import pick_states
-from dmps_verify.falsify import campaign_fingerprint, divergence_scorer, divergence_stage
+from dmps_verify.falsify import (
+    campaign_fingerprint,
+    choose_controller,
+    divergence_scorer,
+    divergence_stage,
+    replay_record,
+)
 from dmps_verify.policies import default_policy
 from dmps_verify.simulate import run_episodes
 from falsification.backends import chunks
-from falsification.campaign import CampaignConfig, clopper_pearson, repeat_summary, run_campaign
+from falsification.campaign import (
+    CampaignConfig,
+    clopper_pearson,
+    counterexample_notes,
+    repeat_summary,
+    run_campaign,
+)
 from falsification.confirm import confirm
 from falsification.rollout import EpisodeRecord, rollout
 from falsification.samplers import SAMPLERS, make_sampler
@@ -314,11 +329,32 @@ def test_cli_falsify_then_replay_to_the_identical_trace(tmp_path, capsys):
     assert main(["replay", str(files[0]), "--controller", "scripted"]) == 0
     replayed = json.loads(capsys.readouterr().out)
     assert replayed["identical"] and replayed["replayed_verdict"] == "confirmed"
+    # --render png: the frame of the first contact, its two agents outlined.
+    drawn = {}
+    real = render_module.render_episode
+
+    def spy(*a, **kw):
+        drawn.update(kw, poses=a[1])
+        return real(*a, **kw)
+
+    with mock.patch.object(render_module, "render_episode", spy):
+        assert (
+            main(["replay", str(files[0]), "--controller", "scripted", "--render", "png", "--out", str(tmp_path)]) == 0
+        )
+    rendered = json.loads(capsys.readouterr().out)
+    png = Path(rendered["render"])
+    assert png == tmp_path / f"{files[0].stem}.png" and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    first = min(rendered["contacts"], key=lambda c: (c["step"], c["time_of_contact"]))
+    rec, _, _ = replay_record(files[0], choose_controller("scripted", None))
+    assert [int(rec.slot_agent[k]) for k in drawn["highlight"]] == [first["agent_i"], first["agent_j"]]
+    assert drawn["png_step"] == first["step"] and len(drawn["poses"]) == len(rec.poses)
     # Another controller, or a file that is no counterexample: exit 2 with one line.
     assert main(["replay", str(files[0]), "--controller", "zero"]) == 2
     plain = tmp_path / "plain.json"
     BASE.save(plain)
     assert main(["replay", str(plain), "--controller", "scripted"]) == 2
+    assert counterexample_notes(Scenario.load(plain)) is None
+    assert counterexample_notes(Scenario.load(files[0]))["trace_sha256"] == replayed["recorded_sha256"]
     # A smaller budget on the same folder reads back its episodes only, and exports just those.
     assert (
         main(
