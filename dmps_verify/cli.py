@@ -859,11 +859,12 @@ def _render_replay(rec, conf, dt_s: float, target: Path) -> Path:
     from sim.render import render_episode
 
     target.parent.mkdir(parents=True, exist_ok=True)
-    highlight, step, note = (), None, "no contact"
+    highlight, labels, step, note = (), (), None, "no contact"
     if conf.contacts:
         first = min(conf.contacts, key=lambda c: (c.step, c.time_of_contact))
         slot_of = {int(a): k for k, a in enumerate(rec.slot_agent) if a >= 0}
         highlight = (slot_of[first.agent_i], slot_of[first.agent_j])
+        labels = (str(first.agent_i), str(first.agent_j))
         step = first.step
         note = f"agents {first.agent_i}, {first.agent_j}: {first.kind} {first.pair} contact at {step * dt_s:.1f} s"
     return render_episode(
@@ -878,6 +879,7 @@ def _render_replay(rec, conf, dt_s: float, target: Path) -> Path:
         png_step=step,
         note=note,
         focus_m=12.0,
+        labels=labels,
     )
 
 

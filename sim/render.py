@@ -100,6 +100,7 @@ def render_episode(
     png_step: int | None = None,
     note: str = "",
     focus_m: float | None = None,
+    labels: tuple[str, ...] = (),
 ) -> Path:
     """Animates a recorded episode to a GIF (or a PNG of one frame for ``.png`` paths).
 
@@ -109,6 +110,7 @@ def render_episode(
         png_step: the step a PNG shows (default: the last frame).
         note: added to every frame's title.
         focus_m: for a PNG with ``highlight``, the half width of a view centred on the highlighted agents.
+        labels: for a PNG, a name written on each highlighted agent (in ``highlight``'s order).
     """
     from matplotlib.animation import FuncAnimation, PillowWriter
 
@@ -145,6 +147,14 @@ def render_episode(
     if path.suffix == ".png":
         shown = png_step if png_step is not None else (frames[-1] if frames else 0)
         draw(shown)
+        for k in highlight:  # where the pair came from: the last 2 s of their centres, a dot each 0.5 s
+            seen = np.nonzero(np.isin(status[: shown + 1, k], (1, 3, 4)))[0]
+            past = seen[seen >= shown - int(round(2.0 / dt_s))]
+            ax.plot(poses[past, k, 0], poses[past, k, 1], "m-", lw=1.0)
+            dots = past[(shown - past) % int(round(0.5 / dt_s)) == 0]
+            ax.plot(poses[dots, k, 0], poses[dots, k, 1], "m.", ms=5)
+        for k, name in zip(highlight, labels, strict=False):
+            ax.annotate(name, poses[shown, k, :2], ha="center", va="center", fontsize=9, fontweight="bold", color="w")
         if focus_m is not None and highlight:
             cx, cy = poses[shown, list(highlight), :2].mean(axis=0)
             ax.set_xlim(cx - focus_m, cx + focus_m)

@@ -348,6 +348,7 @@ def test_cli_falsify_then_replay_to_the_identical_trace(tmp_path, capsys):
     rec, _, _ = replay_record(files[0], choose_controller("scripted", None))
     assert [int(rec.slot_agent[k]) for k in drawn["highlight"]] == [first["agent_i"], first["agent_j"]]
     assert drawn["png_step"] == first["step"] and len(drawn["poses"]) == len(rec.poses)
+    assert drawn["labels"] == (str(first["agent_i"]), str(first["agent_j"]))
     # Another controller, or a file that is no counterexample: exit 2 with one line.
     assert main(["replay", str(files[0]), "--controller", "zero"]) == 2
     plain = tmp_path / "plain.json"
