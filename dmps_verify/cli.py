@@ -866,7 +866,8 @@ def _render_replay(rec, conf, dt_s: float, target: Path) -> Path:
         highlight = (slot_of[first.agent_i], slot_of[first.agent_j])
         labels = (str(first.agent_i), str(first.agent_j))
         step = first.step
-        note = f"agents {first.agent_i}, {first.agent_j}: {first.kind} {first.pair} contact at {step * dt_s:.1f} s"
+        at = (step + first.time_of_contact) * dt_s  # a swept contact lies that fraction into the step from its pose
+        note = f"agents {first.agent_i}, {first.agent_j}: {first.kind} {first.pair} contact at {at:.2f} s"
     return render_episode(
         arterial_map(),
         rec.poses,
