@@ -811,6 +811,7 @@ def _falsify(args, config, base, choice, out: Path, backend) -> int:
     console.print(
         f"wrote {out / 'summary.json'}, {out / 'evals.json'}, {out / 'campaign.png'}, {out / 'campaign.sqlite'}"
     )
+    _replay_hint(args, out, summary)
     if args.divergence_episodes:
         from dmps_verify.falsify import divergence_stage
 
@@ -833,6 +834,23 @@ def _falsify(args, config, base, choice, out: Path, backend) -> int:
         )
         console.print(f"wrote {out / 'divergence'}/sweep.csv, sweep_summary.png, sweep_summary.json")
     return 0
+
+
+def _replay_hint(args, out: Path, summary: dict) -> None:
+    """After a campaign: how many counterexample files it wrote, and the command that replays and draws the
+    least robust of them (the best row where that is confirmed, else the first file)."""
+    files = sorted((out / "counterexamples").glob("ce_*.json"))
+    if not files:
+        return
+    best = out / "counterexamples" / f"ce_{summary.get('best', {}).get('eval_idx', -1):06d}.json"
+    pick = best if best in files else files[0]
+    who = "" if args.controller == "policy" else f" --controller {args.controller}"
+    who += f" --checkpoint {args.checkpoint}" if args.checkpoint else ""
+    console.print(
+        f"{len(files)} counterexample files in {out / 'counterexamples'}; to replay {pick.name} and draw its first"
+        f" contact: dmps-verify replay {pick}{who} --render png --out {out}",
+        soft_wrap=True,  # one line, to copy
+    )
 
 
 def cmd_replay(args) -> int:

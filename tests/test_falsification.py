@@ -319,6 +319,11 @@ def test_cli_falsify_then_replay_to_the_identical_trace(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["config"]["code"] == campaign_fingerprint()  # a resume under changed code is refused
     files = sorted((out / "counterexamples").glob("ce_*.json"))
+    # The command it prints to look at one: the least robust episode's file where that is a counterexample.
+    hint = capsys.readouterr().out.split("dmps-verify replay ")[-1].split()
+    best = out / "counterexamples" / f"ce_{summary['best']['eval_idx']:06d}.json"
+    assert Path(hint[0]) == (best if best in files else files[0])
+    assert hint[1:] == ["--controller", "scripted", "--render", "png", "--out", str(out)]
     assert len(files) == summary["verdicts"].get("confirmed", 0) + summary["verdicts"].get("swept", 0) >= 1
     assert (out / "campaign.png").stat().st_size > 0
     exported = json.loads((out / "evals.json").read_text())
@@ -338,14 +343,12 @@ def test_cli_falsify_then_replay_to_the_identical_trace(tmp_path, capsys):
         return real(*a, **kw)
 
     with mock.patch.object(render_module, "render_episode", spy):
-        assert (
-            main(["replay", str(files[0]), "--controller", "scripted", "--render", "png", "--out", str(tmp_path)]) == 0
-        )
+        assert main(["replay", *hint]) == 0
     rendered = json.loads(capsys.readouterr().out)
     png = Path(rendered["render"])
-    assert png == tmp_path / f"{files[0].stem}.png" and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert png == out / f"{Path(hint[0]).stem}.png" and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     first = min(rendered["contacts"], key=lambda c: (c["step"], c["time_of_contact"]))
-    rec, _, _ = replay_record(files[0], choose_controller("scripted", None))
+    rec, _, _ = replay_record(hint[0], choose_controller("scripted", None))
     assert [int(rec.slot_agent[k]) for k in drawn["highlight"]] == [first["agent_i"], first["agent_j"]]
     assert drawn["png_step"] == first["step"] and len(drawn["poses"]) == len(rec.poses)
     assert drawn["labels"] == (str(first["agent_i"]), str(first["agent_j"]))
