@@ -337,6 +337,8 @@ class _Solver:
     """Call the compiled solver directly (False: through osqp's Python wrapper)."""
     n_solves: int = 0
     n_retries: int = 0
+    n_fallbacks: int = 0
+    """Solves that OSQP did not converge on and Clarabel answered (``_interior_point``)."""
 
     def __post_init__(self):
         w = ACTION_WEIGHT
@@ -429,11 +431,51 @@ class _Solver:
             self.n_retries += 1
             if _status_ok(first) and not _status_ok(res):
                 res = first  # the tighter retry did not converge: keep the first answer (refined later)
-        if _status_infeasible(res):
-            # An infeasibility certificate leaves the ADMM iterate diverged (~1e9); the next solve
-            # (the slack phase, or the next decision) must not warm-start from it.
+        stalled = not _status_ok(res) and not _status_infeasible(res)
+        if stalled:
+            # ADMM did not converge even at 1e-8 and 50000 iterations (an ill-conditioned relaxed QP: the
+            # slack's weight dwarfs the action's). The same QP through an interior-point method instead.
+            res = self._interior_point(vals, lower, upper, q, res.iter)
+            self.n_fallbacks += 1
+        if stalled or _status_infeasible(res):
+            # An infeasibility certificate leaves the ADMM iterate diverged (~1e9), and a stalled one is no
+            # better a start; the next solve (the slack phase, or the next decision) must not warm-start from it.
             self.prob.warm_start(x=np.zeros(3), y=np.zeros(self.n_con + 3))
         return res
+
+    def _interior_point(self, vals: np.ndarray, lower: np.ndarray, upper: np.ndarray, q: np.ndarray, iters: int):
+        """The QP of the last ``solve`` through Clarabel (an interior-point method, converged to 1e-9), as an
+        OSQP-like answer: solved, primal infeasible, or out of iterations. Unpolished, so ``_accept`` runs
+        our KKT polish on it."""
+        import clarabel
+
+        n = self.n_con
+        a = np.zeros((n + 3, 3))
+        a[:n] = vals.reshape(3, n + 1)[:, :n].T
+        a[n:] = np.eye(3)
+        lo, hi = lower >= -_OSQP_INFTY / 2, upper <= _OSQP_INFTY / 2
+        eq = lo & hi & (upper - lower <= 1e-12)
+        lo, hi = lo & ~eq, hi & ~eq
+        # Clarabel: A x + s = b with s in the cones; equalities, then a x <= u, then -a x <= -l.
+        rows = np.vstack((a[eq], a[hi], -a[lo]))
+        rhs = np.concatenate((upper[eq], upper[hi], -lower[lo]))
+        cones = [clarabel.ZeroConeT(int(eq.sum()))] if eq.any() else []
+        cones.append(clarabel.NonnegativeConeT(int(hi.sum() + lo.sum())))
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-9
+        solver = clarabel.DefaultSolver(
+            sp.csc_matrix(np.triu(self.P.toarray())), q, sp.csc_matrix(rows), rhs, cones, settings
+        )
+        sol = solver.solve()
+        status = str(sol.status)
+        if status in ("Solved", "AlmostSolved"):
+            code = osqp.SolverStatus.OSQP_SOLVED
+        elif status in ("PrimalInfeasible", "AlmostPrimalInfeasible"):
+            code = osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE
+        else:
+            code = osqp.SolverStatus.OSQP_MAX_ITER_REACHED
+        return _Answer(np.array(sol.x, dtype=float), int(code), iters + int(sol.iterations), 0)
 
     def refine(self, x: np.ndarray) -> tuple[np.ndarray, bool]:
         """Exact solution on the active set guessed from an ADMM iterate ``x`` (our own polish).

@@ -87,6 +87,29 @@ def test_osqp_matches_cvxpy(case):
         assert np.all(r.action >= p.u_lo - 1e-9) and np.all(r.action <= p.u_hi + 1e-9)
 
 
+def test_a_relaxed_qp_osqp_stalls_on_is_solved_by_the_interior_point_fallback():
+    """A vehicle whose barrier rows need slack, with rows nearly parallel to the steering axis: ADMM ran out of
+    iterations even at 1e-8 (found by Hypothesis above). The Clarabel fallback gives cvxpy's optimum."""
+    scene = make_scene(
+        [
+            dict(kind="vehicle", x=0.0, y=-5.25, heading=0.0, speed=7.5, steer=0.0),
+            dict(kind="robot", x=5.0, y=-5.25, heading=2.5, speed=1.0),
+        ]
+    )
+    p = build_problem(scene, 0, np.zeros(2))
+    f = CBFFilter()
+    r = f.solve_problem(p)
+    u_ref, s_ref, status = solve_cvxpy(p)
+    assert status == "optimal" and s_ref > 0.0
+    assert r.status == "relaxed" and abs(r.slack - s_ref) <= 1e-6
+    assert np.abs(r.qp_action - u_ref).max() <= 1e-4
+    assert f.solver(0, relaxed=True).n_fallbacks == 1
+    # The next decision of that slot warm-starts from a clean state and still matches.
+    r2 = f.solve_problem(build_problem(scene, 0, np.array([0.2, -0.1])))
+    u2, _, _ = solve_cvxpy(build_problem(scene, 0, np.array([0.2, -0.1])))
+    assert np.abs(r2.qp_action - u2).max() <= 1e-4
+
+
 def test_warm_started_filter_matches_cold_solves():
     """The same OSQP instance, reused over a sequence of changing problems, gives cold-solve answers."""
     rng = np.random.default_rng(0)
