@@ -164,8 +164,8 @@ def replay_record(path: str | Path, choice: ControllerChoice) -> tuple[EpisodeRe
 
 
 def replay_report(path: str | Path, rec: EpisodeRecord, conf: Confirmation, notes: dict) -> dict:
-    """``replay``'s answer from ``replay_record``'s: the recorded and replayed trace digests and verdicts;
-    ``identical`` is the verdict."""
+    """What ``dmps-verify replay`` prints of ``replay_record``'s answer: the recorded and replayed trace digests
+    and verdicts; ``identical`` is the verdict."""
     digest = rec.trace_sha256()
     return {
         "file": str(path),
@@ -177,12 +177,6 @@ def replay_report(path: str | Path, rec: EpisodeRecord, conf: Confirmation, note
         "weighted_robustness": rec.weighted,
         "identical": digest == notes["trace_sha256"] and conf.verdict == notes["verdict"],
     }
-
-
-def replay(path: str | Path, choice: ControllerChoice) -> dict:
-    """Re-simulates a counterexample file (``replay_record``) and reports whether its trace and FCL verdict
-    are the recorded ones (``replay_report``)."""
-    return replay_report(path, *replay_record(path, choice))
 
 
 def divergence_stage(

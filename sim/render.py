@@ -12,8 +12,10 @@ import numpy as np  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from sim.map import IntersectionMap  # noqa: E402
+from sim.state import ACTIVE, COLLIDED, OFFROAD  # noqa: E402
 
-STATUS_COLOURS = {0: "none", 1: None, 2: "none", 3: "black", 4: "grey", 5: "none"}
+DRAWN = (ACTIVE, COLLIDED, OFFROAD)
+"""The status codes whose footprint a frame draws (collided red, off the road grey)."""
 
 
 def draw_map(ax, world: IntersectionMap, conflicts: bool = True, xlim=(-30, 30)) -> None:
@@ -118,13 +120,13 @@ def render_episode(
     fig, ax = plt.subplots(figsize=(10, 5))
     draw_map(ax, world, conflicts=False, xlim=(-60, 60))
     patches = []
+    colours = ["tab:blue" if v else "tab:orange" for v in is_vehicle]
     for k in range(poses.shape[1]):
-        colour = "tab:blue" if is_vehicle[k] else "tab:orange"
         marked = k in highlight
         p = Polygon(
             np.zeros((4, 2)),
             closed=True,
-            fc=colour,
+            fc=colours[k],
             ec="m" if marked else "k",
             lw=2.5 if marked else 0.5,
             visible=False,
@@ -136,10 +138,10 @@ def render_episode(
     def draw(t):
         for k, p in enumerate(patches):
             st = int(status[t, k])
-            p.set_visible(st in (1, 3, 4))
-            if st in (1, 3, 4):
+            p.set_visible(st in DRAWN)
+            if st in DRAWN:
                 p.set_xy(_box(*poses[t, k], *half[k]))
-                p.set_facecolor({3: "red", 4: "grey"}.get(st, "tab:blue" if is_vehicle[k] else "tab:orange"))
+                p.set_facecolor({COLLIDED: "red", OFFROAD: "grey"}.get(st, colours[k]))
         title.set_text(f"t = {t * dt_s:5.1f} s   (red: collided){'   ' + note if note else ''}")
         return patches
 
@@ -148,7 +150,7 @@ def render_episode(
         shown = png_step if png_step is not None else (frames[-1] if frames else 0)
         draw(shown)
         for k in highlight:  # where the pair came from: the last 2 s of their centres, a dot each 0.5 s
-            seen = np.nonzero(np.isin(status[: shown + 1, k], (1, 3, 4)))[0]
+            seen = np.nonzero(np.isin(status[: shown + 1, k], DRAWN))[0]
             past = seen[seen >= shown - int(round(2.0 / dt_s))]
             ax.plot(poses[past, k, 0], poses[past, k, 1], "m-", lw=1.0)
             dots = past[(shown - past) % int(round(0.5 / dt_s)) == 0]
