@@ -89,6 +89,14 @@ def _box(x, y, h, hx, hy):
     return local @ np.array([[c, s], [-s, c]]) + np.array([x, y])
 
 
+def _trail(status: np.ndarray, k: int, t: int, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The steps of agent ``k``'s last 2 s up to step ``t`` on which it is drawn, and those of them a
+    whole multiple of 0.5 s before ``t`` (the dots)."""
+    seen = np.nonzero(np.isin(status[: t + 1, k], DRAWN))[0]
+    past = seen[seen >= t - int(round(2.0 / dt_s))]
+    return past, past[(t - past) % int(round(0.5 / dt_s)) == 0]
+
+
 def render_episode(
     world: IntersectionMap,
     poses: np.ndarray,
@@ -112,7 +120,10 @@ def render_episode(
         png_step: the step a PNG shows (default: the last frame).
         note: added to every frame's title.
         focus_m: for a PNG with ``highlight``, the half width of a view centred on the highlighted agents.
-        labels: for a PNG, a name written on each highlighted agent (in ``highlight``'s order).
+        labels: a name written on each highlighted agent (in ``highlight``'s order).
+
+    Each highlighted agent trails its last 2 s of centres, a dot each 0.5 s, in the PNG and in every GIF
+    frame alike; the GIF keeps the whole map in view.
     """
     from matplotlib.animation import FuncAnimation, PillowWriter
 
@@ -149,11 +160,9 @@ def render_episode(
     if path.suffix == ".png":
         shown = png_step if png_step is not None else (frames[-1] if frames else 0)
         draw(shown)
-        for k in highlight:  # where the pair came from: the last 2 s of their centres, a dot each 0.5 s
-            seen = np.nonzero(np.isin(status[: shown + 1, k], DRAWN))[0]
-            past = seen[seen >= shown - int(round(2.0 / dt_s))]
+        for k in highlight:  # where the pair came from
+            past, dots = _trail(status, k, shown, dt_s)
             ax.plot(poses[past, k, 0], poses[past, k, 1], "m-", lw=1.0)
-            dots = past[(shown - past) % int(round(0.5 / dt_s)) == 0]
             ax.plot(poses[dots, k, 0], poses[dots, k, 1], "m.", ms=5)
         for k, name in zip(highlight, labels, strict=False):
             ax.annotate(name, poses[shown, k, :2], ha="center", va="center", fontsize=9, fontweight="bold", color="w")
@@ -163,7 +172,26 @@ def render_episode(
             ax.set_ylim(cy - focus_m / 2, cy + focus_m / 2)
         fig.savefig(path, dpi=110)
     else:
-        anim = FuncAnimation(fig, draw, frames=frames, blit=False)
+        fig.set_size_inches(12, 3.4)  # the whole road, 120 m by 26 m, with little margin
+        fig.tight_layout()
+        trails = [(ax.plot([], [], "m-", lw=1.0)[0], ax.plot([], [], "m.", ms=5)[0]) for _ in highlight]
+        names = [
+            ax.text(0.0, 0.0, name, ha="center", va="center", fontsize=8, fontweight="bold", color="w", visible=False)
+            for name in labels[: len(highlight)]
+        ]
+
+        def frame(t):
+            drawn = draw(t)
+            for k, (line, dot) in zip(highlight, trails, strict=True):
+                past, dots = _trail(status, k, t, dt_s) if int(status[t, k]) in DRAWN else ([], [])
+                line.set_data(poses[past, k, 0], poses[past, k, 1])
+                dot.set_data(poses[dots, k, 0], poses[dots, k, 1])
+            for k, text in zip(highlight, names, strict=False):
+                text.set_position(poses[t, k, :2])
+                text.set_visible(int(status[t, k]) in DRAWN)
+            return drawn
+
+        anim = FuncAnimation(fig, frame, frames=frames, blit=False)
         anim.save(path, writer=PillowWriter(fps=int(round(1.0 / (dt_s * every)))))
     plt.close(fig)
     return path
