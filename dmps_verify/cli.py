@@ -11,6 +11,7 @@ import json
 import math
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from rich.console import Console
@@ -120,6 +121,18 @@ def cmd_layout(args) -> int:
     return 0
 
 
+def _bench_progress(args) -> Callable[[str], None]:
+    """A bench's progress lines, dimmed on stderr; none under ``--json``."""
+    return (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
+
+
+def _printed_json(args, res: dict) -> bool:
+    """Under ``--json``: prints ``res`` as one JSON object on stdout, and says whether it did."""
+    if args.json:
+        print(json.dumps(res))
+    return bool(args.json)
+
+
 def cmd_bench(args) -> int:
     if args.target == "train":
         return _bench_train(args)
@@ -130,7 +143,7 @@ def cmd_bench(args) -> int:
     if args.target == "falsify":
         from dmps_verify.falsify import bench_falsify
 
-        say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
+        say = _bench_progress(args)
         try:
             res = bench_falsify(
                 episodes=args.falsify_episodes, repeats=args.repeats, progress=say, ray_workers=args.ray_workers
@@ -138,8 +151,7 @@ def cmd_bench(args) -> int:
         except RuntimeError as exc:  # Ray missing, or its workers on another torch
             err_console.print(f"error: {exc}", highlight=False, soft_wrap=True)
             return 2
-        if args.json:
-            print(json.dumps(res))
+        if _printed_json(args, res):
             return 0
         console.print(
             f"bench falsify ({res['episodes']} dense episodes, {res['torch_threads']} threads, median of "
@@ -157,12 +169,11 @@ def cmd_bench(args) -> int:
     from dmps_verify.bench import bench_sim
 
     sizes = tuple(int(x) for x in args.batch_sizes.split(","))
-    say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
+    say = _bench_progress(args)
     res = bench_sim(
         sizes, steps=args.steps, repeats=args.repeats, compile=not args.no_compile, peer=not args.no_peer, progress=say
     )
-    if args.json:
-        print(json.dumps(res))
+    if _printed_json(args, res):
         return 0
     table = Table(title="bench sim: agent-steps/s (median of repeats), dense traffic")
     for col in ("B", "LiDAR", "ours", "VMAS", "ours / VMAS", "active share"):
@@ -303,8 +314,7 @@ def _bench_dmps(args) -> int:
         horizon = horizon if args.shipped_horizon is None else args.shipped_horizon
         shipped = (latent, hidden, horizon)
     res = bench_dmps(shipped, batched_calls=args.batched_calls)
-    if args.json:
-        print(json.dumps(res))
+    if _printed_json(args, res):
         return 0
     table = Table(title="bench dmps: one correction for a dense scene (25 agents)")
     for col in ("size", "gradient", "p50 ms", "p90 ms", "p99 ms", "batched agent-steps/s (B = 256)"):
@@ -354,7 +364,7 @@ def _bench_safety(args) -> int:
         others = ", ".join(x for x in SOLVERS[1:] if "+" not in x)
         err_console.print(f"[red]--nmpc-solver takes ipopt first, then any of {others}[/red]")
         return 2
-    say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
+    say = _bench_progress(args)
     with _c_stdout_to_stderr():
         res = bench_safety(
             n_scenes=args.scenes,
@@ -363,8 +373,7 @@ def _bench_safety(args) -> int:
             progress=say,
             nmpc_solvers=solvers,
         )
-    if args.json:
-        print(json.dumps(res))
+    if _printed_json(args, res):
         return 0
     table = Table(title="bench safety: latency per decision, ms (one agent unless named)")
     for col in ("layer", "n", "p50", "p90", "p99", "target p50"):
@@ -393,10 +402,9 @@ def _bench_train(args) -> int:
     if unknown:
         err_console.print(f"[red]unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}[/red]")
         return 2
-    say = (lambda msg: None) if args.json else (lambda msg: err_console.print(f"[dim]{msg}[/dim]"))
+    say = _bench_progress(args)
     res = bench_train(variants, iterations=args.iterations, warmup=args.warmup, progress=say)
-    if args.json:
-        print(json.dumps(res))
+    if _printed_json(args, res):
         return 0
     table = Table(
         title=f"bench train: each shipped recipe's training iterations (medians); target <= {TRAIN_TARGET_MIN:g} min"
