@@ -447,6 +447,17 @@ def bench_safety(
         "states": f"{n_scenes} dense scenes (seeds 2000..), {steps} consecutive steps from t = 6 s, scripted nominal",
         "dmps_model": model_source,
         "cbf_shortcut_share": shortcut / max(len(lat["cbf_osqp"]), 1),
+        # OSQP solves of the timed decisions, those run again (out of iterations, or unpolished), and those
+        # OSQP did not converge on that went to the interior-point fallback (Clarabel)
+        **{
+            f"cbf_osqp_{name}": sum(
+                getattr(f.solver(slot, relaxed), f"n_{name}")
+                for f in filters.values()
+                for slot in range(env0.state.status.shape[1])
+                for relaxed in (False, True)
+            )
+            for name in ("solves", "retries", "fallbacks")
+        },
         "nmpc_agents": [
             {"scene": b, "agent": i, "vehicle": v, "nearest_m": round(float(d), 2)} for d, b, i, v in chosen
         ],

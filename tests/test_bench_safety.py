@@ -35,6 +35,11 @@ def test_bench_safety_json(capfd):
         # Fatrop times the same solves under its own keys
         assert res[f"{key}_fatrop"]["n"] == res[key]["n"]
         assert res[f"{key}_fatrop_vehicle"]["n"] == res[f"{key}_vehicle"]["n"]
+    # every decision OSQP was called on is one solve at least (two: the hard phase, then the relaxed one)
+    cfg = res["settings"]
+    assert (
+        res["cbf_osqp_qp"]["n"] <= cfg["cbf_osqp_solves"] and 0 <= cfg["cbf_osqp_fallbacks"] <= cfg["cbf_osqp_solves"]
+    )
     agree = res["settings"]["nmpc_solver_agreement"]["fatrop"]
     assert agree["solves"] == res["nmpc_h10_cold"]["n"] and agree["feasible_differs"] == 0
     assert agree["max_first_action_diff"] < 1e-3
