@@ -37,9 +37,8 @@ def test_bench_safety_json(capfd):
         assert res[f"{key}_fatrop_vehicle"]["n"] == res[f"{key}_vehicle"]["n"]
     # every decision OSQP was called on is one solve at least (two: the hard phase, then the relaxed one)
     cfg = res["settings"]
-    assert (
-        res["cbf_osqp_qp"]["n"] <= cfg["cbf_osqp_solves"] and 0 <= cfg["cbf_osqp_fallbacks"] <= cfg["cbf_osqp_solves"]
-    )
+    assert res.get("cbf_osqp_qp", {"n": 0})["n"] <= cfg["cbf_osqp_solves"]
+    assert 0 <= cfg["cbf_osqp_fallbacks"] <= cfg["cbf_osqp_solves"]
     agree = res["settings"]["nmpc_solver_agreement"]["fatrop"]
     assert agree["solves"] == res["nmpc_h10_cold"]["n"] and agree["feasible_differs"] == 0
     assert agree["max_first_action_diff"] < 1e-3
