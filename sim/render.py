@@ -9,6 +9,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib import patheffects  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from sim.map import IntersectionMap  # noqa: E402
@@ -97,6 +98,29 @@ def _trail(status: np.ndarray, k: int, t: int, dt_s: float) -> tuple[np.ndarray,
     return past, past[(t - past) % int(round(0.5 / dt_s)) == 0]
 
 
+def _name_at(pose: np.ndarray, half: np.ndarray) -> tuple[float, float]:
+    """The point above an agent's centre at the height of its footprint's highest corner, where its name
+    is written."""
+    return float(pose[0]), float(_box(*pose, *half)[:, 1].max())
+
+
+def _name(ax, name: str, xy, fontsize: int):
+    """Writes a highlighted agent's name just above ``xy`` (see ``_name_at``), in magenta with a white
+    edge, so that the name never hides the agent (a robot is smaller than its name)."""
+    return ax.annotate(
+        name,
+        xy,
+        xytext=(0, 3),
+        textcoords="offset points",
+        ha="center",
+        va="bottom",
+        fontsize=fontsize,
+        fontweight="bold",
+        color="m",
+        path_effects=[patheffects.withStroke(linewidth=2.5, foreground="w")],
+    )
+
+
 def render_episode(
     world: IntersectionMap,
     poses: np.ndarray,
@@ -165,7 +189,7 @@ def render_episode(
             ax.plot(poses[past, k, 0], poses[past, k, 1], "m-", lw=1.0)
             ax.plot(poses[dots, k, 0], poses[dots, k, 1], "m.", ms=5)
         for k, name in zip(highlight, labels, strict=False):
-            ax.annotate(name, poses[shown, k, :2], ha="center", va="center", fontsize=9, fontweight="bold", color="w")
+            _name(ax, name, _name_at(poses[shown, k], half[k]), fontsize=9)
         if focus_m is not None and highlight:
             cx, cy = poses[shown, list(highlight), :2].mean(axis=0)
             ax.set_xlim(cx - focus_m, cx + focus_m)
@@ -175,10 +199,7 @@ def render_episode(
         fig.set_size_inches(12, 3.4)  # the whole road, 120 m by 26 m, with little margin
         fig.tight_layout()
         trails = [(ax.plot([], [], "m-", lw=1.0)[0], ax.plot([], [], "m.", ms=5)[0]) for _ in highlight]
-        names = [
-            ax.text(0.0, 0.0, name, ha="center", va="center", fontsize=8, fontweight="bold", color="w", visible=False)
-            for name in labels[: len(highlight)]
-        ]
+        names = [_name(ax, name, (0.0, 0.0), fontsize=8) for name in labels[: len(highlight)]]
 
         def frame(t):
             drawn = draw(t)
@@ -187,7 +208,7 @@ def render_episode(
                 line.set_data(poses[past, k, 0], poses[past, k, 1])
                 dot.set_data(poses[dots, k, 0], poses[dots, k, 1])
             for k, text in zip(highlight, names, strict=False):
-                text.set_position(poses[t, k, :2])
+                text.xy = _name_at(poses[t, k], half[k])
                 text.set_visible(int(status[t, k]) in DRAWN)
             return drawn
 

@@ -48,3 +48,23 @@ def test_gif_trails_the_highlighted_pair_and_draws_every_frame(tmp_path):
     assert counts[0] > 0
     assert counts[10] > counts[1] > counts[0]
     assert counts[-1] < counts[14]
+
+
+def _pixels_of(image: Image.Image, rgb: tuple[int, int, int]) -> int:
+    a = np.asarray(image.convert("RGB")).astype(int)
+    return int((np.abs(a - np.array(rgb)).max(axis=-1) <= 3).sum())
+
+
+def test_png_names_the_pair_without_hiding_either_agent(tmp_path):
+    poses, status = _trace()
+    half = np.array([[2.3, 1.0], [0.4, 0.35]])
+    kinds = np.array([True, False])
+    args = (arterial_map(), poses, status, kinds, half)
+    opts = dict(highlight=(0, 1), png_step=20, focus_m=12.0)
+    named = render_episode(*args, tmp_path / "n.png", DT_S, labels=("3", "7"), **opts)
+    bare = render_episode(*args, tmp_path / "b.png", DT_S, **opts)
+    with Image.open(named) as a, Image.open(bare) as b:
+        assert _magenta_pixels(a) > _magenta_pixels(b)  # the names are written
+        for fill in [(31, 119, 180), (255, 127, 14)]:  # tab:blue (the vehicle) and tab:orange (the robot)
+            assert _pixels_of(b, fill) > 50
+            assert _pixels_of(a, fill) == _pixels_of(b, fill)
