@@ -181,37 +181,34 @@ def render_episode(
         return patches
 
     frames = list(range(0, poses.shape[0], every))
-    if path.suffix == ".png":
+    png = path.suffix == ".png"
+    if not png:
+        fig.set_size_inches(12, 3.4)  # the whole road, 120 m by 26 m, with little margin
+        fig.tight_layout()
+    # where the pair came from, and who they are: one set of artists, moved by every frame
+    trails = [(ax.plot([], [], "m-", lw=1.0)[0], ax.plot([], [], "m.", ms=5)[0]) for _ in highlight]
+    names = [_name(ax, name, (0.0, 0.0), fontsize=9 if png else 8) for name in labels[: len(highlight)]]
+
+    def frame(t):
+        drawn = draw(t)
+        for k, (line, dot) in zip(highlight, trails, strict=True):
+            past, dots = _trail(status, k, t, dt_s) if int(status[t, k]) in DRAWN else ([], [])
+            line.set_data(poses[past, k, 0], poses[past, k, 1])
+            dot.set_data(poses[dots, k, 0], poses[dots, k, 1])
+        for k, text in zip(highlight, names, strict=False):
+            text.xy = _name_at(poses[t, k], half[k])
+            text.set_visible(int(status[t, k]) in DRAWN)
+        return drawn
+
+    if png:
         shown = png_step if png_step is not None else (frames[-1] if frames else 0)
-        draw(shown)
-        for k in highlight:  # where the pair came from
-            past, dots = _trail(status, k, shown, dt_s)
-            ax.plot(poses[past, k, 0], poses[past, k, 1], "m-", lw=1.0)
-            ax.plot(poses[dots, k, 0], poses[dots, k, 1], "m.", ms=5)
-        for k, name in zip(highlight, labels, strict=False):
-            _name(ax, name, _name_at(poses[shown, k], half[k]), fontsize=9)
+        frame(shown)
         if focus_m is not None and highlight:
             cx, cy = poses[shown, list(highlight), :2].mean(axis=0)
             ax.set_xlim(cx - focus_m, cx + focus_m)
             ax.set_ylim(cy - focus_m / 2, cy + focus_m / 2)
         fig.savefig(path, dpi=110)
     else:
-        fig.set_size_inches(12, 3.4)  # the whole road, 120 m by 26 m, with little margin
-        fig.tight_layout()
-        trails = [(ax.plot([], [], "m-", lw=1.0)[0], ax.plot([], [], "m.", ms=5)[0]) for _ in highlight]
-        names = [_name(ax, name, (0.0, 0.0), fontsize=8) for name in labels[: len(highlight)]]
-
-        def frame(t):
-            drawn = draw(t)
-            for k, (line, dot) in zip(highlight, trails, strict=True):
-                past, dots = _trail(status, k, t, dt_s) if int(status[t, k]) in DRAWN else ([], [])
-                line.set_data(poses[past, k, 0], poses[past, k, 1])
-                dot.set_data(poses[dots, k, 0], poses[dots, k, 1])
-            for k, text in zip(highlight, names, strict=False):
-                text.xy = _name_at(poses[t, k], half[k])
-                text.set_visible(int(status[t, k]) in DRAWN)
-            return drawn
-
         anim = FuncAnimation(fig, frame, frames=frames, blit=False)
         anim.save(path, writer=PillowWriter(fps=int(round(1.0 / (dt_s * every)))))
     plt.close(fig)
